@@ -1,0 +1,367 @@
+"""Medium behaviour policies: SB3 SAC trained in a source world until it reaches D4RL-medium level.
+
+Training is resumable: every evaluation writes a checkpoint (network and optimizer weights,
+entropy coefficient, counters) and the replay buffer, each to a temporary name that is then
+renamed. A resumed run restarts the episode that was in progress when it stopped; everything
+else continues exactly.
+
+A finished policy is exported as weights only (safetensors: actor, critic, critic target and
+the entropy coefficient) with a JSON record of how it was made and the CSV training log. It is
+loaded back into an SB3 `SAC` without unpickling anything.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import hashlib
+import json
+import os
+import time
+from dataclasses import dataclass
+
+import gymnasium
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from tqdm.auto import tqdm
+
+import odrl_envs  # noqa: F401  (registers the worlds)
+from odrl_envs.envs import ROBOTS
+from odrl_envs.scores import normalized_score
+
+POLICY_DIR = os.path.join(os.path.dirname(__file__), "policies")
+WEIGHTS_FILE = "policy.safetensors"
+INFO_FILE = "info.json"
+LOG_FILE = "train_log.csv"
+LOG_FIELDS = ("timesteps", "eval_return_mean", "eval_return_std", "eval_normalized_score", "wall_time_s")
+
+
+@dataclass(frozen=True)
+class BehaviourConfig:
+    """How a medium behaviour policy is trained (SB3 SAC defaults unless stated)."""
+
+    robot: str
+    seed: int = 0
+    max_timesteps: int = 1_000_000
+    eval_every: int = 5_000
+    eval_episodes: int = 5
+    # Stop at the first evaluation whose normalized score (D4RL reference of the source) lies
+    # in [stop_score, band_high]; band_low..band_high is what counts as "medium".
+    stop_score: float = 40.0
+    band_low: float = 35.0
+    band_high: float = 65.0
+    learning_starts: int = 5_000
+    batch_size: int = 256
+    learning_rate: float = 3e-4
+    buffer_size: int = 1_000_000
+    gamma: float = 0.99
+    tau: float = 0.005
+    net_arch: tuple[int, ...] = (256, 256)
+
+    def __post_init__(self):
+        if self.robot not in ROBOTS:
+            raise ValueError(f"robot {self.robot!r} is not one of {', '.join(ROBOTS)}")
+        if not self.band_low <= self.stop_score <= self.band_high:
+            raise ValueError("stop_score must lie in [band_low, band_high]")
+
+
+def source_env_id(robot: str) -> str:
+    return f"{robot}-source"
+
+
+def _atomic_write(path: str, write) -> None:
+    tmp = f"{path}.{os.getpid()}.tmp"
+    write(tmp)
+    os.replace(tmp, path)
+
+
+def _build_sac(config: BehaviourConfig, env):
+    from stable_baselines3 import SAC
+
+    return SAC(
+        "MlpPolicy",
+        env,
+        learning_rate=config.learning_rate,
+        buffer_size=config.buffer_size,
+        learning_starts=config.learning_starts,
+        batch_size=config.batch_size,
+        gamma=config.gamma,
+        tau=config.tau,
+        policy_kwargs={"net_arch": list(config.net_arch)},
+        seed=config.seed,
+        device="cpu",
+        verbose=0,
+    )
+
+
+def policy_tensors(model) -> dict[str, torch.Tensor]:
+    """The weights that define a SAC agent (no optimizer state)."""
+    tensors = {f"policy.{k}": v.detach().cpu().contiguous() for k, v in model.policy.state_dict().items()}
+    tensors["log_ent_coef"] = model.log_ent_coef.detach().cpu().reshape(1).contiguous()
+    return tensors
+
+
+def load_policy_tensors(model, tensors: dict[str, torch.Tensor]) -> None:
+    policy_state = {k[len("policy."):]: v for k, v in tensors.items() if k.startswith("policy.")}
+    model.policy.load_state_dict(policy_state)
+    with torch.no_grad():
+        model.log_ent_coef.copy_(tensors["log_ent_coef"].reshape(model.log_ent_coef.shape))
+
+
+def evaluate_deterministic(model, env_id: str, episodes: int, seed: int) -> np.ndarray:
+    """Undiscounted returns of `episodes` deterministic episodes, seeded seed, seed+1, ..."""
+    env = gymnasium.make(env_id)
+    returns = []
+    for i in range(episodes):
+        obs, _ = env.reset(seed=seed + i)
+        done, total = False, 0.0
+        while not done:
+            action, _ = model.predict(obs, deterministic=True)
+            obs, reward, terminated, truncated, _ = env.step(action)
+            total += float(reward)
+            done = terminated or truncated
+        returns.append(total)
+    env.close()
+    return np.asarray(returns)
+
+
+class _ProgressCallback:
+    """tqdm bar over environment steps, built lazily for SB3's callback protocol."""
+
+    def __init__(self, bar):
+        from stable_baselines3.common.callbacks import BaseCallback
+
+        class _Cb(BaseCallback):
+            def _on_step(inner) -> bool:
+                bar.update(1)
+                return True
+
+        self.callback = _Cb()
+
+
+# --------------------------------------------------------------------------------------------
+# checkpoints
+
+
+def _save_checkpoint(run_dir: str, model, state: dict) -> None:
+    rb = model.replay_buffer
+    n = rb.buffer_size if rb.full else rb.pos
+    arrays = {
+        "observations": rb.observations[:n],
+        "next_observations": rb.next_observations[:n],
+        "actions": rb.actions[:n],
+        "rewards": rb.rewards[:n],
+        "dones": rb.dones[:n],
+        "timeouts": rb.timeouts[:n],
+        "pos": np.asarray(rb.pos),
+        "full": np.asarray(rb.full),
+        "timesteps": np.asarray(model.num_timesteps),
+    }
+
+    def write_replay(tmp):
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+
+    _atomic_write(os.path.join(run_dir, "replay.npz"), write_replay)
+    ckpt = {
+        "tensors": policy_tensors(model),
+        "actor_optimizer": model.actor.optimizer.state_dict(),
+        "critic_optimizer": model.critic.optimizer.state_dict(),
+        "ent_coef_optimizer": model.ent_coef_optimizer.state_dict(),
+        "num_timesteps": model.num_timesteps,
+        "n_updates": model._n_updates,
+        "state": state,
+    }
+    _atomic_write(os.path.join(run_dir, "checkpoint.pt"), lambda tmp: torch.save(ckpt, tmp))
+
+
+def _load_checkpoint(run_dir: str, model) -> dict | None:
+    path = os.path.join(run_dir, "checkpoint.pt")
+    if not os.path.exists(path):
+        return None
+    ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    load_policy_tensors(model, ckpt["tensors"])
+    model.actor.optimizer.load_state_dict(ckpt["actor_optimizer"])
+    model.critic.optimizer.load_state_dict(ckpt["critic_optimizer"])
+    model.ent_coef_optimizer.load_state_dict(ckpt["ent_coef_optimizer"])
+    model.num_timesteps = int(ckpt["num_timesteps"])
+    model._n_updates = int(ckpt["n_updates"])
+    with np.load(os.path.join(run_dir, "replay.npz"), allow_pickle=False) as replay:
+        if int(replay["timesteps"]) != model.num_timesteps:
+            raise RuntimeError(
+                f"{run_dir}: replay buffer ({int(replay['timesteps'])} steps) does not match the "
+                f"checkpoint ({model.num_timesteps} steps); delete the run directory to start over"
+            )
+        rb = model.replay_buffer
+        n = len(replay["observations"])
+        for key in ("observations", "next_observations", "actions", "rewards", "dones", "timeouts"):
+            getattr(rb, key)[:n] = replay[key]
+        rb.pos = int(replay["pos"])
+        rb.full = bool(replay["full"])
+    return dict(ckpt["state"])
+
+
+def _read_log(run_dir: str) -> list[dict]:
+    path = os.path.join(run_dir, LOG_FILE)
+    if not os.path.exists(path):
+        return []
+    with open(path, newline="", encoding="utf-8") as f:
+        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
+
+
+def _write_log(path: str, rows: list[dict]) -> None:
+    def write(tmp):
+        with open(tmp, "w", newline="", encoding="utf-8") as f:
+            w = csv.DictWriter(f, fieldnames=LOG_FIELDS)
+            w.writeheader()
+            for row in rows:
+                w.writerow({k: row[k] for k in LOG_FIELDS})
+
+    _atomic_write(path, write)
+
+
+# --------------------------------------------------------------------------------------------
+# training and export
+
+
+def train_behaviour(config: BehaviourConfig, run_dir: str, export_dir: str | None = None) -> dict:
+    """Train (or resume) SAC in `{robot}-source` until its deterministic score is medium.
+
+    Returns the export record. The exported policy goes to `export_dir`
+    (default: the package's `policies/{robot}`).
+    """
+    os.makedirs(run_dir, exist_ok=True)
+    config_path = os.path.join(run_dir, "config.json")
+    config_json = dataclasses.asdict(config)
+    if os.path.exists(config_path):
+        with open(config_path, encoding="utf-8") as f:
+            stored = json.load(f)
+        if stored != json.loads(json.dumps(config_json)):
+            raise ValueError(
+                f"{run_dir} holds a run with another config ({config_path}); "
+                "pass the same options or another --run-dir"
+            )
+    else:
+        _atomic_write(config_path, lambda tmp: open(tmp, "w", encoding="utf-8").write(json.dumps(config_json, indent=1)))
+
+    env_id = source_env_id(config.robot)
+    env = gymnasium.make(env_id)
+    model = _build_sac(config, env)
+    state = _load_checkpoint(run_dir, model) or {"wall_time_s": 0.0, "candidate": None, "done": False}
+    log = _read_log(run_dir)
+    if state["done"]:
+        return export_policy(config, run_dir, export_dir)
+    if model.num_timesteps:
+        print(f"resuming {config.robot} behaviour training at {model.num_timesteps} steps")
+
+    started = time.time() - state["wall_time_s"]
+    bar = tqdm(total=config.max_timesteps, initial=model.num_timesteps, desc=f"SAC {config.robot}", unit="step")
+    progress = _ProgressCallback(bar)
+    while model.num_timesteps < config.max_timesteps:
+        chunk = min(config.eval_every, config.max_timesteps - model.num_timesteps)
+        model.learn(chunk, callback=progress.callback, reset_num_timesteps=False)
+        returns = evaluate_deterministic(model, env_id, config.eval_episodes, seed=10_000 + config.seed)
+        score = float(normalized_score(env_id, returns.mean()))
+        state["wall_time_s"] = time.time() - started
+        log.append(
+            {
+                "timesteps": model.num_timesteps,
+                "eval_return_mean": float(returns.mean()),
+                "eval_return_std": float(returns.std()),
+                "eval_normalized_score": score,
+                "wall_time_s": state["wall_time_s"],
+            }
+        )
+        bar.set_postfix(score=f"{score:.1f}")
+        in_band = config.band_low <= score <= config.band_high
+        if in_band and (state["candidate"] is None or score > state["candidate"]["score"]):
+            state["candidate"] = {"timesteps": model.num_timesteps, "score": score, "returns": returns.tolist()}
+            save_file(policy_tensors(model), os.path.join(run_dir, "candidate.safetensors"))
+        stop = (config.stop_score <= score <= config.band_high) or (
+            score > config.band_high and state["candidate"] is not None
+        )
+        state["done"] = bool(stop)
+        _write_log(os.path.join(run_dir, LOG_FILE), log)
+        _save_checkpoint(run_dir, model, state)
+        if stop:
+            break
+    bar.close()
+    env.close()
+    if state["candidate"] is None:
+        raise RuntimeError(
+            f"{config.robot}: no evaluation reached the medium band "
+            f"[{config.band_low}, {config.band_high}] within {config.max_timesteps} steps; see {run_dir}/{LOG_FILE}"
+        )
+    state["done"] = True
+    return export_policy(config, run_dir, export_dir)
+
+
+def export_policy(config: BehaviourConfig, run_dir: str, export_dir: str | None = None) -> dict:
+    """Copy the best in-band policy of a finished run into the package layout."""
+    import stable_baselines3
+
+    ckpt = torch.load(os.path.join(run_dir, "checkpoint.pt"), map_location="cpu", weights_only=True)
+    candidate = ckpt["state"]["candidate"]
+    export_dir = export_dir or os.path.join(POLICY_DIR, config.robot)
+    os.makedirs(export_dir, exist_ok=True)
+    tensors = load_file(os.path.join(run_dir, "candidate.safetensors"))
+    weights_path = os.path.join(export_dir, WEIGHTS_FILE)
+    _atomic_write(weights_path, lambda tmp: save_file(tensors, tmp))
+    log = _read_log(run_dir)
+    _write_log(os.path.join(export_dir, LOG_FILE), log)
+    record = {
+        "robot": config.robot,
+        "env_id": source_env_id(config.robot),
+        "algorithm": "SAC",
+        "stable_baselines3_version": stable_baselines3.__version__,
+        "config": dataclasses.asdict(config),
+        "timesteps": candidate["timesteps"],
+        "eval_returns": candidate["returns"],
+        "eval_normalized_score": candidate["score"],
+        "wall_time_s": log[-1]["wall_time_s"] if log else None,
+        "sha256": file_sha256(weights_path),
+        "command": f"python -m odrl_envs.collect behaviour --robot {config.robot} --seed {config.seed}",
+    }
+    _atomic_write(
+        os.path.join(export_dir, INFO_FILE),
+        lambda tmp: open(tmp, "w", encoding="utf-8").write(json.dumps(record, indent=1)),
+    )
+    return record
+
+
+def file_sha256(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def shipped_robots() -> list[str]:
+    """Robots whose medium policy ships with the package."""
+    return [r for r in ROBOTS if os.path.exists(os.path.join(POLICY_DIR, r, WEIGHTS_FILE))]
+
+
+def load_behaviour_policy(robot: str, env=None, policy_dir: str | None = None):
+    """The shipped medium SAC of `robot` as an SB3 `SAC` (weights-only load, no pickle).
+
+    `env` (default: the source world) is the env the returned model will act in or be
+    fine-tuned on; its spaces must match the source world's.
+    Returns (model, info) where info is the policy's JSON record.
+    """
+    policy_dir = policy_dir or os.path.join(POLICY_DIR, robot)
+    weights = os.path.join(policy_dir, WEIGHTS_FILE)
+    if not os.path.exists(weights):
+        raise FileNotFoundError(
+            f"no medium behaviour policy for {robot!r} at {weights}; shipped: "
+            f"{', '.join(shipped_robots()) or 'none'}. Train one with "
+            f"`python -m odrl_envs.collect behaviour --robot {robot}`"
+        )
+    with open(os.path.join(policy_dir, INFO_FILE), encoding="utf-8") as f:
+        info = json.load(f)
+    config = BehaviourConfig(**{**info["config"], "net_arch": tuple(info["config"]["net_arch"])})
+    env = env if env is not None else gymnasium.make(source_env_id(robot))
+    model = _build_sac(config, env)
+    load_policy_tensors(model, load_file(weights))
+    return model, info
