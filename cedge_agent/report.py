@@ -1,0 +1,172 @@
+"""Aggregate evaluation results of many runs into a markdown table and a plot.
+
+A run directory holds `run.json` (task, method label, seed, stage wall times) and
+`eval/results.json` (written by `evaluate.py`). Runs of the same task and method label but
+different seeds are combined: the table shows mean +- std over seeds of the normalized score,
+as in the paper's tables.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections import defaultdict
+
+import numpy as np
+
+RESULTS_RELPATH = os.path.join("eval", "results.json")
+
+
+def find_results(runs_dir: str) -> list[dict]:
+    """Every evaluated run below `runs_dir`: its results JSON joined with its run record."""
+    if not os.path.isdir(runs_dir):
+        raise FileNotFoundError(f"runs directory {runs_dir!r} does not exist")
+    found = []
+    for root, _dirs, files in os.walk(runs_dir):
+        if "results.json" not in files or os.path.basename(root) != "eval":
+            continue
+        run_dir = os.path.dirname(root)
+        with open(os.path.join(root, "results.json"), encoding="utf-8") as f:
+            results = json.load(f)
+        record = {}
+        if os.path.exists(os.path.join(run_dir, "run.json")):
+            with open(os.path.join(run_dir, "run.json"), encoding="utf-8") as f:
+                record = json.load(f)
+        found.append(
+            {
+                "run_dir": run_dir,
+                "task": results["task"],
+                "method": record.get("label") or results.get("extra", {}).get("label") or os.path.basename(run_dir),
+                "seed_mean_scores": results["seed_mean_scores"],
+                "seed_mean_returns": results["seed_mean_returns"],
+                "stages": record.get("stages", {}),
+                "synthetic_quality": record.get("synthetic_quality"),
+            }
+        )
+    return sorted(found, key=lambda r: (r["task"], r["method"], r["run_dir"]))
+
+
+def aggregate(results: list[dict]) -> dict[tuple[str, str], dict]:
+    """(task, method) -> mean, std over seeds and the number of seeds."""
+    groups: dict[tuple[str, str], list[float]] = defaultdict(list)
+    for r in results:
+        groups[(r["task"], r["method"])].extend(r["seed_mean_scores"])
+    return {
+        key: {"mean": float(np.mean(v)), "std": float(np.std(v)), "n_seeds": len(v)}
+        for key, v in sorted(groups.items())
+    }
+
+
+def markdown_table(table: dict[tuple[str, str], dict]) -> str:
+    """Rows: tasks; columns: methods; cells: mean +- std (n seeds) of the normalized score."""
+    tasks = sorted({t for t, _ in table})
+    methods = sorted({m for _, m in table})
+    lines = ["| task | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
+    for task in tasks:
+        cells = []
+        for method in methods:
+            cell = table.get((task, method))
+            cells.append("" if cell is None else f"{cell['mean']:.1f} ± {cell['std']:.1f} (n={cell['n_seeds']})")
+        lines.append(f"| {task} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def plot(table: dict[tuple[str, str], dict], path: str) -> str:
+    """Grouped bar chart of normalized scores (error bars: std over seeds), saved as PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = sorted({t for t, _ in table})
+    methods = sorted({m for _, m in table})
+    width = 0.8 / max(len(methods), 1)
+    fig, ax = plt.subplots(figsize=(max(6, 1.8 * len(tasks) * max(1, len(methods)) / 2), 4))
+    for i, method in enumerate(methods):
+        xs, means, stds = [], [], []
+        for j, task in enumerate(tasks):
+            if (task, method) in table:
+                xs.append(j + (i - (len(methods) - 1) / 2) * width)
+                means.append(table[(task, method)]["mean"])
+                stds.append(table[(task, method)]["std"])
+        ax.bar(xs, means, width, yerr=stds, capsize=3, label=method)
+    ax.set_xticks(range(len(tasks)))
+    ax.set_xticklabels(tasks, rotation=15)
+    ax.set_ylabel("normalized score (ODRL reference)")
+    ax.axhline(0, color="black", linewidth=0.5)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    tmp = f"{path}.{os.getpid()}.tmp.png"
+    fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path
+
+
+def _stage_table(results: list[dict]) -> str:
+    stages = sorted({s for r in results for s in r["stages"]})
+    if not stages:
+        return ""
+    lines = ["| run | " + " | ".join(stages) + " |", "|---|" + "---|" * len(stages)]
+    for r in results:
+        cells = []
+        for s in stages:
+            info = r["stages"].get(s)
+            if not info:
+                cells.append("")
+            elif info.get("reused"):
+                cells.append("reused")
+            else:
+                cells.append(f"{info.get('wall_time_s', float('nan')):.0f} s")
+        lines.append(f"| {os.path.relpath(r['run_dir'])} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _quality_table(results: list[dict]) -> str:
+    rows = [r for r in results if r.get("synthetic_quality")]
+    if not rows:
+        return ""
+    keys = list(rows[0]["synthetic_quality"].keys())
+    lines = ["| run | " + " | ".join(keys) + " |", "|---|" + "---|" * len(keys)]
+    for r in rows:
+        q = r["synthetic_quality"]
+        lines.append(
+            f"| {os.path.relpath(r['run_dir'])} | "
+            + " | ".join(f"{q[k]:.4g}" if isinstance(q.get(k), (int, float)) else str(q.get(k, "")) for k in keys)
+            + " |"
+        )
+    return "\n".join(lines)
+
+
+def build_report(runs_dir: str, out_dir: str | None = None) -> tuple[str, str]:
+    """Write `report.md` and `report.png` for all evaluated runs below `runs_dir`."""
+    results = find_results(runs_dir)
+    if not results:
+        raise FileNotFoundError(
+            f"no evaluated runs below {runs_dir!r} (looked for */eval/results.json); "
+            "run `python evaluate.py --run DIR` first"
+        )
+    out_dir = out_dir or runs_dir
+    os.makedirs(out_dir, exist_ok=True)
+    table = aggregate(results)
+    png = plot(table, os.path.join(out_dir, "report.png"))
+    parts = [
+        "# Results",
+        "",
+        "Normalized score (100 * (J - min) / (max - min), ODRL's reference returns), mean ± std over seeds.",
+        "",
+        markdown_table(table),
+    ]
+    stage_table = _stage_table(results)
+    if stage_table:
+        parts += ["", "## Wall time of each stage", "", stage_table]
+    quality = _quality_table(results)
+    if quality:
+        parts += ["", "## Synthetic data: mean target-dynamics error of transitions", "", quality]
+    parts += ["", f"![scores]({os.path.basename(png)})", ""]
+    md_path = os.path.join(out_dir, "report.md")
+    tmp = f"{md_path}.{os.getpid()}.tmp"
+    with open(tmp, "w", encoding="utf-8") as f:
+        f.write("\n".join(parts))
+    os.replace(tmp, md_path)
+    return md_path, png

@@ -1,0 +1,135 @@
+"""Evaluate any agent with an SB3-style `predict()` on a task, with ODRL-normalized scores.
+
+The agent may be a Stable-Baselines3 model, a CEDGE planner, or anything else whose
+`predict(observation, state, episode_start, deterministic)` follows SB3's contract.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import time
+from dataclasses import asdict, dataclass, field
+
+import gymnasium
+import numpy as np
+
+import odrl_envs  # noqa: F401  (registers the worlds)
+from odrl_envs.scores import normalized_score
+from odrl_envs.tasks import resolve_task_id
+
+
+@dataclass
+class EvaluationResult:
+    """Returns and normalized scores of `episodes` episodes for each seed."""
+
+    task: str
+    seeds: list[int]
+    episodes_per_seed: int
+    deterministic: bool
+    returns: list[list[float]]  # [seed][episode]
+    lengths: list[list[int]]
+    normalized_scores: list[list[float]]
+    wall_time_s: float
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def seed_mean_scores(self) -> list[float]:
+        return [float(np.mean(s)) for s in self.normalized_scores]
+
+    @property
+    def mean_score(self) -> float:
+        return float(np.mean(self.seed_mean_scores))
+
+    @property
+    def std_score(self) -> float:
+        """Standard deviation over seeds of the per-seed mean score (0 for one seed)."""
+        return float(np.std(self.seed_mean_scores))
+
+    def to_json(self) -> dict:
+        out = asdict(self)
+        out["seed_mean_scores"] = self.seed_mean_scores
+        out["seed_mean_returns"] = [float(np.mean(r)) for r in self.returns]
+        out["mean_score"] = self.mean_score
+        out["std_score"] = self.std_score
+        out["mean_return"] = float(np.mean(self.returns))
+        return out
+
+    def save(self, directory: str, stem: str = "results") -> tuple[str, str]:
+        """Write `{stem}.json` and `{stem}.csv` (one row per episode) atomically."""
+        os.makedirs(directory, exist_ok=True)
+        json_path = os.path.join(directory, f"{stem}.json")
+        csv_path = os.path.join(directory, f"{stem}.csv")
+        tmp = f"{json_path}.{os.getpid()}.tmp"
+        with open(tmp, "w", encoding="utf-8") as f:
+            json.dump(self.to_json(), f, indent=1)
+        os.replace(tmp, json_path)
+        tmp = f"{csv_path}.{os.getpid()}.tmp"
+        with open(tmp, "w", newline="", encoding="utf-8") as f:
+            writer = csv.writer(f)
+            writer.writerow(["task", "seed", "episode", "return", "length", "normalized_score"])
+            for seed, rets, lens, scores in zip(self.seeds, self.returns, self.lengths, self.normalized_scores):
+                for i, (r, n, s) in enumerate(zip(rets, lens, scores)):
+                    writer.writerow([self.task, seed, i, f"{r:.6f}", n, f"{s:.6f}"])
+        os.replace(tmp, csv_path)
+        return json_path, csv_path
+
+
+def make_vec_env(task: str, n_envs: int, seed: int, env_kwargs: dict | None = None):
+    """An SB3 DummyVecEnv of `n_envs` Monitor-wrapped copies of `task`, seeded seed, seed+1, ..."""
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    task_id = resolve_task_id(task)
+    kwargs = env_kwargs or {}
+    vec = DummyVecEnv([lambda: Monitor(gymnasium.make(task_id, **kwargs)) for _ in range(n_envs)])
+    vec.seed(seed)
+    return vec
+
+
+def evaluate(
+    agent,
+    task: str,
+    episodes: int = 10,
+    seeds: tuple[int, ...] | list[int] = (0,),
+    n_envs: int = 5,
+    deterministic: bool = True,
+    env_kwargs: dict | None = None,
+) -> EvaluationResult:
+    """Run `episodes` full episodes per seed with SB3's `evaluate_policy` over a vectorized env.
+
+    Each seed seeds both the environments and, where the agent has one, its own sampler
+    (`agent.set_random_seed(seed)` if present), so a result is reproducible.
+    """
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if n_envs < 1:
+        raise ValueError(f"n_envs must be >= 1, got {n_envs}")
+    task_id = resolve_task_id(task)
+    n_envs = min(n_envs, episodes)
+    started = time.time()
+    all_returns, all_lengths, all_scores = [], [], []
+    for seed in seeds:
+        if hasattr(agent, "set_random_seed"):
+            agent.set_random_seed(int(seed))
+        vec = make_vec_env(task_id, n_envs, int(seed), env_kwargs)
+        returns, lengths = evaluate_policy(
+            agent, vec, n_eval_episodes=episodes, deterministic=deterministic, return_episode_rewards=True
+        )
+        vec.close()
+        all_returns.append([float(r) for r in returns])
+        all_lengths.append([int(n) for n in lengths])
+        all_scores.append([float(s) for s in np.atleast_1d(normalized_score(task_id, np.asarray(returns)))])
+    return EvaluationResult(
+        task=task_id,
+        seeds=[int(s) for s in seeds],
+        episodes_per_seed=episodes,
+        deterministic=deterministic,
+        returns=all_returns,
+        lengths=all_lengths,
+        normalized_scores=all_scores,
+        wall_time_s=time.time() - started,
+    )

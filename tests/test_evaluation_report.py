@@ -1,0 +1,88 @@
+import json
+import os
+
+import gymnasium
+import numpy as np
+import pytest
+
+import odrl_envs  # noqa: F401
+from cedge_agent.report import aggregate, build_report, find_results, markdown_table
+from odrl_envs.evaluation import EvaluationResult, evaluate
+from odrl_envs.scores import normalized_score
+
+
+class ConstantAgent:
+    """A predict()-agent that always outputs the same action (SB3 contract, batched)."""
+
+    def __init__(self, action):
+        self.action = np.asarray(action, np.float32)
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=False):
+        obs = np.asarray(observation)
+        if obs.ndim == 1:
+            return self.action.copy(), state
+        return np.repeat(self.action[None], len(obs), axis=0), state
+
+
+def _manual_return(task, action, seed):
+    env = gymnasium.make(task)
+    env.reset(seed=seed)
+    total, done = 0.0, False
+    while not done:
+        _, r, term, trunc, _ = env.step(action)
+        total += r
+        done = term or trunc
+    return total
+
+
+def test_evaluate_matches_a_manual_rollout_and_scores_it():
+    action = np.full(6, 0.3, np.float32)
+    result = evaluate(ConstantAgent(action), "HalfCheetah-source", episodes=1, seeds=[3], n_envs=1)
+    expected = _manual_return("HalfCheetah-source", action, seed=3)
+    # SB3's Monitor reports episode returns rounded to 6 decimals.
+    assert result.returns[0][0] == pytest.approx(expected, abs=1e-6)
+    assert result.lengths == [[1000]]
+    assert result.normalized_scores[0][0] == pytest.approx(normalized_score("HalfCheetah-source", expected))
+
+
+def test_evaluate_rejects_bad_counts():
+    with pytest.raises(ValueError, match="episodes"):
+        evaluate(ConstantAgent(np.zeros(6)), "HalfCheetah-source", episodes=0)
+
+
+def _fake_run(root, name, task, label, scores_per_seed):
+    run_dir = os.path.join(root, name)
+    res = EvaluationResult(
+        task=task,
+        seeds=list(range(len(scores_per_seed))),
+        episodes_per_seed=len(scores_per_seed[0]),
+        deterministic=True,
+        returns=[[float(s) * 10 for s in seed] for seed in scores_per_seed],
+        lengths=[[1000] * len(seed) for seed in scores_per_seed],
+        normalized_scores=[list(map(float, seed)) for seed in scores_per_seed],
+        wall_time_s=1.0,
+    )
+    res.save(os.path.join(run_dir, "eval"))
+    with open(os.path.join(run_dir, "run.json"), "w") as f:
+        json.dump({"label": label, "stages": {"prior": {"wall_time_s": 12.0}}}, f)
+    return run_dir
+
+
+def test_report_aggregates_mean_and_std_over_seeds(tmp_path):
+    root = str(tmp_path)
+    _fake_run(root, "a", "HalfCheetah-gravity-0.5", "cedge-planner", [[10.0, 20.0]])  # seed mean 15
+    _fake_run(root, "b", "HalfCheetah-gravity-0.5", "cedge-planner", [[25.0, 25.0]])  # seed mean 25
+    _fake_run(root, "c", "HalfCheetah-gravity-0.5", "iql", [[5.0]])
+    table = aggregate(find_results(root))
+    cell = table[("HalfCheetah-gravity-0.5", "cedge-planner")]
+    assert cell["mean"] == pytest.approx(20.0) and cell["std"] == pytest.approx(5.0) and cell["n_seeds"] == 2
+    md = markdown_table(table)
+    assert "| HalfCheetah-gravity-0.5 | 20.0 ± 5.0 (n=2) | 5.0 ± 0.0 (n=1) |" in md
+    md_path, png_path = build_report(root)
+    assert os.path.getsize(png_path) > 1000
+    assert "20.0 ± 5.0" in open(md_path).read()
+
+
+def test_report_without_runs_says_what_to_do(tmp_path):
+    with pytest.raises(FileNotFoundError, match="evaluate.py"):
+        build_report(str(tmp_path))
