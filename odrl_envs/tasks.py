@@ -300,6 +300,19 @@ def close_matches(task: str, n: int = 5) -> list[str]:
     return [lower[h] for h in hits]
 
 
+def valid_levels(task: str) -> tuple[str, list[str]] | None:
+    """For an id whose level is wrong (``HalfCheetah-gravity-0.7``): (its prefix, valid levels)."""
+    low = task.lower()
+    prefixes: dict[str, list[str]] = {}
+    for t in catalogue().values():
+        if t.level is not None:
+            prefixes.setdefault(t.id[: -len(t.level) - 1], []).append(t.level)
+    for prefix, levels in prefixes.items():
+        if low.startswith(prefix.lower() + "-"):
+            return prefix, levels
+    return None
+
+
 def resolve_task_id(task: str) -> str:
     """Map a canonical id or ODRL's spelling (any case) to the canonical id.
 
@@ -320,6 +333,9 @@ def resolve_task_id(task: str) -> str:
         pass
     hint = close_matches(key)
     msg = f"unknown task {task!r}"
+    levels = valid_levels(key)
+    if levels:
+        msg += f"; valid levels for {levels[0]}: {', '.join(levels[1])}"
     msg += f"; closest valid ids: {', '.join(hint)}" if hint else ""
     msg += " (all ids: odrl_envs.task_ids())"
     raise UnknownTaskError(msg)
