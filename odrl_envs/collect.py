@@ -1,6 +1,12 @@
 """Command line for building the project's data: behaviour policies, source and target datasets.
 
     python -m odrl_envs.collect behaviour --robot HalfCheetah
+    python -m odrl_envs.collect source --robot HalfCheetah --transitions 1000000
+    python -m odrl_envs.collect target --task HalfCheetah-gravity-0.5 --transitions 5000
+
+`source` and `target` write into the data store (``$ODRL_DATA_DIR`` or the user cache directory)
+under the name ``odrl_envs.datasets.load`` looks for, or to ``--out``; an existing file is never
+overwritten unless ``--overwrite`` is given.
 """
 
 from __future__ import annotations
@@ -28,6 +34,64 @@ def _behaviour(args) -> int:
     return 0
 
 
+def _report(path: str, meta: dict) -> None:
+    size = os.path.getsize(path)
+    score = meta.get("normalized_score")
+    print(
+        f"{meta['kind']} dataset of {meta['task']}: {path} ({size / 2**20:.1f} MiB), "
+        f"{meta['n_transitions']} transitions, {meta['n_episodes']} episodes "
+        f"({meta.get('n_complete_episodes', meta['n_episodes'])} ended by the world), "
+        f"mean return {meta['return_mean']:.1f} +- {meta['return_std']:.1f}, normalized score "
+        f"{'n/a' if score is None else f'{score:.1f}'}"
+    )
+
+
+def _check_out(path: str, overwrite: bool) -> None:
+    if os.path.exists(path) and not overwrite:
+        raise SystemExit(f"{path} exists; pass --overwrite to replace it, or --out for another file")
+
+
+def _source(args) -> int:
+    import torch
+
+    from odrl_envs.datasets import write_dataset
+    from odrl_envs.datasets.collection import collect_source
+    from odrl_envs.datasets.store import dataset_path
+
+    torch.set_num_threads(args.threads)
+    path = args.out or dataset_path(args.robot, "source", args.transitions, args.seed)
+    _check_out(path, args.overwrite)
+    ds = collect_source(args.robot, args.transitions, seed=args.seed, n_envs=args.n_envs, policy_dir=args.policy_dir)
+    meta = write_dataset(path, ds, ds.metadata)
+    _report(path, meta)
+    return 0
+
+
+def _target(args) -> int:
+    import torch
+
+    from odrl_envs.datasets import write_dataset
+    from odrl_envs.datasets.collection import collect_target
+    from odrl_envs.datasets.store import dataset_path
+
+    torch.set_num_threads(args.threads)
+    path = args.out or dataset_path(args.task, "target", args.transitions, args.seed, args.finetune_steps)
+    _check_out(path, args.overwrite)
+    ds = collect_target(
+        args.task,
+        args.transitions,
+        finetune_steps=args.finetune_steps,
+        seed=args.seed,
+        n_envs=args.n_envs,
+        policy_dir=args.policy_dir,
+    )
+    meta = write_dataset(path, ds, ds.metadata)
+    _report(path, meta)
+    if args.finetune_steps:
+        print(f"fine-tuned {args.finetune_steps} SAC steps in {meta['finetune_wall_s']:.0f} s before collecting")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m odrl_envs.collect", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -40,6 +104,34 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--export-dir", default=None, help="where the finished policy goes (default: inside the package)")
     b.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     b.set_defaults(func=_behaviour)
+
+    from odrl_envs.datasets.collection import DEFAULT_FINETUNE_STEPS, DEFAULT_SOURCE_ENVS
+
+    s = sub.add_parser("source", help="roll the medium policy out in {Robot}-source (stochastic actions)")
+    s.add_argument("--robot", required=True, choices=["HalfCheetah", "Hopper", "Walker2d", "Ant"])
+    s.add_argument("--transitions", type=int, default=1_000_000)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--n-envs", type=int, default=DEFAULT_SOURCE_ENVS, help="vectorized envs (changes the data)")
+    s.add_argument("--policy-dir", default=None, help="behaviour policy directory (default: the shipped one)")
+    s.add_argument("--out", default=None, help="output hdf5 (default: the data store's file)")
+    s.add_argument("--overwrite", action="store_true", help="replace an existing output file")
+    s.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    s.set_defaults(func=_source)
+
+    t = sub.add_parser("target", help="fine-tune the medium policy in a target world, then collect there")
+    t.add_argument("--task", required=True, help="target task id, e.g. HalfCheetah-gravity-0.5")
+    t.add_argument("--transitions", type=int, default=5_000)
+    t.add_argument(
+        "--finetune-steps", type=int, default=DEFAULT_FINETUNE_STEPS,
+        help=f"SAC steps in the target world before collecting (default {DEFAULT_FINETUNE_STEPS}; 0: source policy as is)",
+    )
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--n-envs", type=int, default=None, help="vectorized envs (default: one per 1000 transitions, <= 8)")
+    t.add_argument("--policy-dir", default=None, help="behaviour policy directory (default: the shipped one)")
+    t.add_argument("--out", default=None, help="output hdf5 (default: the data store's file)")
+    t.add_argument("--overwrite", action="store_true", help="replace an existing output file")
+    t.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    t.set_defaults(func=_target)
     return parser
 
 

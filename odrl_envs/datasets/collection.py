@@ -1,0 +1,362 @@
+"""Collecting D4RL-layout datasets by rolling a SAC behaviour policy out in vectorized worlds.
+
+* :func:`collect_source`: the shipped medium policy of a robot in ``{Robot}-source`` with
+  stochastic actions (as D4RL's medium data), default 1,000,000 transitions.
+* :func:`collect_target`: the same policy, optionally fine-tuned with SAC in the target world for
+  ``finetune_steps`` environment steps (``0`` uses it as it is), then rolled out stochastically
+  there; default 5,000 transitions (ODRL's target-data size).
+
+Episodes are stored contiguously, in the order they finish (ties: env index). When the budget is
+reached, the episodes still running are appended (env order) and cut so that exactly
+``n_transitions`` remain; the last transition of every cut episode is marked as a **timeout** so
+every episode ends with a flag. Return statistics in the metadata are over the episodes that the
+world itself ended (terminated or hit its 1,000-step limit); where none did, over the cut ones.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+import time
+from typing import Any, Callable
+
+import gymnasium
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+import odrl_envs  # noqa: F401  (registers the worlds)
+from odrl_envs.datasets.episodes import episode_bounds
+from odrl_envs.datasets.hdf5io import Dataset, episode_returns
+from odrl_envs.envs import MAX_EPISODE_STEPS, ROBOTS
+
+# One target must take <= 10 minutes on 2 cores. SB3 SAC runs at about 50 steps/s on these
+# cores with nothing else running and ~37 steps/s next to two background trainings (measured),
+# so 15,000 steps take 5-7 minutes; the 5,000-transition collection adds seconds.
+DEFAULT_FINETUNE_STEPS = 15_000
+DEFAULT_FINETUNE_WARMUP = 2_000
+DEFAULT_SOURCE_ENVS = 16
+MAX_TARGET_ENVS = 8
+
+
+def robot_of(task: str) -> str:
+    """Robot name of a task id (canonical or ODRL spelling)."""
+    from odrl_envs.tasks import resolve_task_id
+
+    robot = resolve_task_id(task).split("-")[0]
+    if robot not in ROBOTS:
+        raise ValueError(f"task {task!r} does not belong to one of {', '.join(ROBOTS)}")
+    return robot
+
+
+class BatchedActor:
+    """A SAC actor as a batched numpy function: obs (B, obs_dim) -> actions (B, act_dim).
+
+    Stochastic actions are ``tanh(mean + std * eps)`` (SB3's squashed Gaussian), with ``eps``
+    from the actor's own ``torch.Generator`` so a seed fixes them without touching global RNGs.
+    Actions are returned in the env's units (SB3's ``unscale_action``), float32.
+    """
+
+    def __init__(self, model, deterministic: bool = False, seed: int = 0):
+        self.actor = model.actor
+        self.deterministic = deterministic
+        self.generator = torch.Generator().manual_seed(int(seed))
+        space = model.action_space
+        self.low = np.asarray(space.low, np.float32)
+        self.high = np.asarray(space.high, np.float32)
+
+    @torch.no_grad()
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        obs_t = torch.as_tensor(np.asarray(obs, np.float32))
+        mean, log_std, _ = self.actor.get_action_dist_params(obs_t)
+        if self.deterministic:
+            squashed = torch.tanh(mean)
+        else:
+            eps = torch.randn(mean.shape, generator=self.generator, dtype=mean.dtype)
+            squashed = torch.tanh(mean + log_std.exp() * eps)
+        a = squashed.numpy()
+        return (self.low + 0.5 * (a + 1.0) * (self.high - self.low)).astype(np.float32)
+
+
+def rollout(
+    policy: Callable[[np.ndarray], np.ndarray],
+    env_id: str,
+    n_transitions: int,
+    n_envs: int = 8,
+    seed: int = 0,
+    progress: bool = True,
+    desc: str | None = None,
+) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Roll ``policy`` out in ``n_envs`` copies of ``env_id`` until ``n_transitions`` are stored.
+
+    Sub-env ``i`` is reset with seed ``seed + i`` and then keeps its own RNG stream, so the
+    result is a function of (policy, env_id, n_transitions, n_envs, seed). Returns the
+    D4RL-layout arrays (see the module docstring for the order and the budget cut) and stats:
+    ``returns`` / ``lengths`` of the episodes the world ended, ``n_cut_episodes``, ``wall_s``.
+    """
+    if n_transitions < 1:
+        raise ValueError(f"n_transitions must be >= 1, got {n_transitions}")
+    if n_envs < 1:
+        raise ValueError(f"n_envs must be >= 1, got {n_envs}")
+    envs = gymnasium.vector.SyncVectorEnv(
+        [lambda: gymnasium.make(env_id) for _ in range(n_envs)],
+        autoreset_mode=gymnasium.vector.AutoresetMode.SAME_STEP,
+    )
+    horizon = envs.envs[0].spec.max_episode_steps or MAX_EPISODE_STEPS
+    obs_dim = envs.single_observation_space.shape[0]
+    act_dim = envs.single_action_space.shape[0]
+    # Per-env buffers of the running episode; a finished episode is copied out in one slice.
+    buf = {
+        "observations": np.zeros((n_envs, horizon, obs_dim), np.float32),
+        "actions": np.zeros((n_envs, horizon, act_dim), np.float32),
+        "rewards": np.zeros((n_envs, horizon), np.float32),
+        "next_observations": np.zeros((n_envs, horizon, obs_dim), np.float32),
+        "terminals": np.zeros((n_envs, horizon), bool),
+    }
+    length = np.zeros(n_envs, np.int64)
+    rows = np.arange(n_envs)
+    finished: list[dict[str, np.ndarray]] = []
+    returns, lengths = [], []
+    n_finished = 0
+
+    def take(i: int, truncated_at_end: bool) -> dict[str, np.ndarray]:
+        k = int(length[i])
+        ep = {key: arr[i, :k].copy() for key, arr in buf.items()}
+        ep["timeouts"] = np.zeros(k, bool)
+        ep["timeouts"][-1] = truncated_at_end and not ep["terminals"][-1]
+        return ep
+
+    started = time.perf_counter()
+    obs, _ = envs.reset(seed=seed)
+    bar = tqdm(total=n_transitions, desc=desc or f"collect {env_id}", unit="tr", disable=not progress, mininterval=0.5)
+    while n_finished + int(length.sum()) < n_transitions:
+        actions = policy(obs)
+        next_obs, rewards, terminated, truncated, infos = envs.step(actions)
+        done = terminated | truncated
+        real_next = next_obs
+        if done.any():
+            real_next = next_obs.copy()
+            for i in np.flatnonzero(done):
+                real_next[i] = infos["final_obs"][i]
+        buf["observations"][rows, length] = obs
+        buf["actions"][rows, length] = actions
+        buf["rewards"][rows, length] = rewards
+        buf["next_observations"][rows, length] = real_next
+        buf["terminals"][rows, length] = terminated
+        length += 1
+        for i in np.flatnonzero(done):
+            ep = take(int(i), truncated_at_end=True)
+            finished.append(ep)
+            returns.append(float(ep["rewards"].sum(dtype=np.float64)))
+            lengths.append(len(ep["rewards"]))
+            n_finished += len(ep["rewards"])
+            length[i] = 0
+        obs = next_obs
+        bar.update(n_envs)
+    bar.close()
+    envs.close()
+    cut = [take(i, truncated_at_end=True) for i in range(n_envs) if length[i] > 0]
+    episodes = finished + cut
+    arrays = {key: np.concatenate([ep[key] for ep in episodes]) for key in episodes[0]}
+    arrays = {key: arr[:n_transitions] for key, arr in arrays.items()}
+    # The budget cut lands inside an episode: its last kept transition ends it as a timeout.
+    if not arrays["terminals"][-1]:
+        arrays["timeouts"][-1] = True
+    # Statistics only over finished episodes that the cut left whole.
+    whole = np.cumsum(np.asarray(lengths, np.int64)) <= n_transitions
+    stats = {
+        "returns": np.asarray(returns)[whole],
+        "lengths": np.asarray(lengths)[whole],
+        "n_cut_episodes": len(episode_bounds(arrays["terminals"], arrays["timeouts"])) - int(whole.sum()),
+        "wall_s": time.perf_counter() - started,
+    }
+    return arrays, stats
+
+
+def _return_metadata(task: str, arrays: dict[str, np.ndarray], stats: dict[str, Any]) -> dict[str, Any]:
+    from odrl_envs.scores import normalized_score
+
+    returns, over = stats["returns"], "episodes ended by the world"
+    if len(returns) == 0:
+        returns, over = episode_returns(arrays), "episodes cut at the transition budget (none ended)"
+    mean = float(returns.mean())
+    return {
+        "return_mean": mean,
+        "return_std": float(returns.std()),
+        "normalized_score": float(normalized_score(task, mean)),
+        "returns_over": over,
+        "n_complete_episodes": int(len(stats["returns"])),
+        "complete_episode_length_mean": float(stats["lengths"].mean()) if len(stats["lengths"]) else None,
+    }
+
+
+def _quality(info: dict) -> str:
+    """'medium' when the policy's recorded score lies in its training config's medium band."""
+    score, config = info.get("eval_normalized_score"), info.get("config", {})
+    low, high = config.get("band_low", 35.0), config.get("band_high", 65.0)
+    if score is not None and low <= score <= high:
+        return "medium"
+    return f"not medium (behaviour policy score {score})"
+
+
+def _policy_identity(info: dict, policy_dir: str) -> dict[str, Any]:
+    from odrl_envs.datasets.behaviour import WEIGHTS_FILE, file_sha256
+
+    weights = os.path.join(policy_dir, WEIGHTS_FILE)
+    return {
+        "behaviour_policy": {
+            "robot": info.get("robot"),
+            "algorithm": info.get("algorithm", "SAC"),
+            "env_id": info.get("env_id"),
+            "timesteps": info.get("timesteps"),
+            "eval_normalized_score": info.get("eval_normalized_score"),
+            "path": os.path.abspath(weights),
+        },
+        # The hash of the weights actually loaded (not the one recorded in info.json).
+        "behaviour_sha256": file_sha256(weights),
+    }
+
+
+def _resolve_policy_dir(robot: str, policy_dir: str | None) -> str:
+    from odrl_envs.datasets.behaviour import POLICY_DIR
+
+    return policy_dir or os.path.join(POLICY_DIR, robot)
+
+
+def collect_source(
+    robot: str,
+    n_transitions: int = 1_000_000,
+    seed: int = 0,
+    n_envs: int = DEFAULT_SOURCE_ENVS,
+    policy_dir: str | None = None,
+    progress: bool = True,
+) -> Dataset:
+    """Source data: the robot's medium policy, stochastic actions, in ``{robot}-source``.
+
+    ``robot`` may also be a task id of that robot. Returns an unsaved :class:`Dataset`
+    (kind ``source``) whose metadata records the policy's identity and sha256 and the settings.
+    """
+    from odrl_envs.datasets.behaviour import load_behaviour_policy
+
+    robot = robot if robot in ROBOTS else robot_of(robot)
+    task = f"{robot}-source"
+    policy_dir = _resolve_policy_dir(robot, policy_dir)
+    model, info = load_behaviour_policy(robot, policy_dir=policy_dir)
+    actor = BatchedActor(model, deterministic=False, seed=seed)
+    arrays, stats = rollout(actor, task, n_transitions, n_envs=n_envs, seed=seed, progress=progress, desc=f"source {robot}")
+    meta = {
+        "task": task,
+        "kind": "source",
+        **_policy_identity(info, policy_dir),
+        "seed": int(seed),
+        "n_envs": int(n_envs),
+        "actions_sampled": "stochastic (squashed Gaussian)",
+        "quality": _quality(info),
+        "collect_wall_s": stats["wall_s"],
+        **_return_metadata(task, arrays, stats),
+    }
+    return Dataset(arrays, meta)
+
+
+def _tensors_sha256(model) -> str:
+    from odrl_envs.datasets.behaviour import policy_tensors
+
+    h = hashlib.sha256()
+    for key, tensor in sorted(policy_tensors(model).items()):
+        h.update(key.encode())
+        h.update(tensor.numpy().tobytes())
+    return h.hexdigest()
+
+
+def finetune(model, env_id: str, steps: int, seed: int = 0, warmup: int = DEFAULT_FINETUNE_WARMUP, progress: bool = True):
+    """Fine-tune an SB3 SAC ``model`` (already bound to ``env_id``) for ``steps`` env steps there.
+
+    The replay buffer starts with ``warmup`` transitions of the model's own stochastic policy in
+    the target world (not SB3's uniform-random warm-up, which would undo the medium policy);
+    then SAC runs with one gradient step per env step. Returns the model.
+    """
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    if steps <= 0:
+        return model
+    model.set_random_seed(seed)
+    warm, _ = rollout(BatchedActor(model, seed=seed + 1), env_id, warmup, n_envs=1, seed=seed + 1_000, progress=False)
+    for i in range(len(warm["rewards"])):
+        model.replay_buffer.add(
+            warm["observations"][i : i + 1],
+            warm["next_observations"][i : i + 1],
+            warm["actions"][i : i + 1],
+            warm["rewards"][i : i + 1],
+            warm["terminals"][i : i + 1],
+            [{}],
+        )
+    model.learning_starts = 0
+    bar = tqdm(total=steps, desc=f"fine-tune SAC in {env_id}", unit="step", disable=not progress)
+
+    class _Bar(BaseCallback):
+        def _on_step(self) -> bool:
+            bar.update(1)
+            return True
+
+    model.learn(steps, callback=_Bar(), reset_num_timesteps=True)
+    bar.close()
+    return model
+
+
+def collect_target(
+    task: str,
+    n_transitions: int = 5_000,
+    finetune_steps: int = DEFAULT_FINETUNE_STEPS,
+    seed: int = 0,
+    n_envs: int | None = None,
+    policy_dir: str | None = None,
+    progress: bool = True,
+) -> Dataset:
+    """Target data: the robot's medium policy, fine-tuned in the target world for
+    ``finetune_steps`` steps (``0``: as it is), rolled out with stochastic actions there.
+
+    ``n_envs`` defaults to one env per 1,000 transitions (at most 8), so a 5,000-transition set
+    holds whole episodes as ODRL's does. Returns an unsaved :class:`Dataset` (kind ``target``).
+    """
+    from odrl_envs.datasets.behaviour import load_behaviour_policy
+    from odrl_envs.tasks import resolve_task_id
+
+    task = resolve_task_id(task)
+    robot = robot_of(task)
+    if task.endswith("-source"):
+        raise ValueError(f"{task!r} is a source world; target collection needs a target task such as {robot}-gravity-0.5")
+    if task not in gymnasium.registry:
+        raise ValueError(f"target world {task!r} is not registered with gymnasium (import odrl_envs first)")
+    if finetune_steps < 0:
+        raise ValueError(f"finetune_steps must be >= 0, got {finetune_steps}")
+    n_envs = n_envs or max(1, min(MAX_TARGET_ENVS, math.ceil(n_transitions / MAX_EPISODE_STEPS)))
+    policy_dir = _resolve_policy_dir(robot, policy_dir)
+    started = time.perf_counter()
+    model, info = load_behaviour_policy(robot, env=gymnasium.make(task), policy_dir=policy_dir)
+    finetune(model, task, finetune_steps, seed=seed, progress=progress)
+    finetune_s = time.perf_counter() - started
+    actor = BatchedActor(model, deterministic=False, seed=seed)
+    arrays, stats = rollout(actor, task, n_transitions, n_envs=n_envs, seed=seed, progress=progress, desc=f"target {task}")
+    returns_meta = _return_metadata(task, arrays, stats)
+    meta = {
+        "task": task,
+        "kind": "target",
+        **_policy_identity(info, policy_dir),
+        "seed": int(seed),
+        "n_envs": int(n_envs),
+        "actions_sampled": "stochastic (squashed Gaussian)",
+        "finetune_steps": int(finetune_steps),
+        "finetune_warmup": int(DEFAULT_FINETUNE_WARMUP if finetune_steps > 0 else 0),
+        "finetune_wall_s": finetune_s,
+        "collecting_policy_sha256": _tensors_sha256(model),
+        "quality": _quality(info),
+        "quality_detail": {
+            "finetune_steps": int(finetune_steps),
+            "return_mean": returns_meta["return_mean"],
+            "normalized_score": returns_meta["normalized_score"],
+        },
+        "collect_wall_s": stats["wall_s"],
+        **returns_meta,
+    }
+    return Dataset(arrays, meta)

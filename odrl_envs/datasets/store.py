@@ -1,0 +1,160 @@
+"""The data store: ``load(task, kind)`` returns a validated dataset, building it when absent.
+
+Files live in the data directory: ``$ODRL_DATA_DIR`` if set, else the user cache directory
+(``platformdirs.user_cache_dir("odrl_envs")``, e.g. ``~/.cache/odrl_envs``)::
+
+    {data_dir}/source/{Robot}-source_n{N}_seed{S}.hdf5
+    {data_dir}/target/{Task}_n{N}_ft{F}_seed{S}.hdf5
+
+The name encodes every setting that changes the data, so different settings never share a file.
+A file that exists but is truncated, corrupt, invalid or made with other settings is reported
+with its path and the way out (delete it); it is never used and never overwritten.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from typing import Any
+
+from odrl_envs.datasets.hdf5io import Dataset, DatasetError, read_dataset, write_dataset
+
+DEFAULT_SOURCE_TRANSITIONS = 1_000_000
+DEFAULT_TARGET_TRANSITIONS = 5_000
+
+
+def data_dir() -> str:
+    """``$ODRL_DATA_DIR``, else the user cache directory of ``odrl_envs``."""
+    env = os.environ.get("ODRL_DATA_DIR")
+    if env:
+        return os.path.abspath(os.path.expanduser(env))
+    import platformdirs
+
+    return platformdirs.user_cache_dir("odrl_envs")
+
+
+def _canonical(task: str, kind: str) -> str:
+    from odrl_envs.datasets.collection import robot_of
+    from odrl_envs.tasks import resolve_task_id
+
+    from odrl_envs.envs import ROBOTS
+
+    if kind not in ("source", "target"):
+        raise ValueError(f"kind {kind!r} is not 'source' or 'target'")
+    if task in ROBOTS:  # a bare robot name stands for its source world
+        task = f"{task}-source"
+    try:
+        task = resolve_task_id(task)
+    except KeyError:
+        raise ValueError(f"unknown task {task!r}; pass a canonical id such as 'HalfCheetah-gravity-0.5'") from None
+    if kind == "source":
+        return f"{robot_of(task)}-source"
+    if task.endswith("-source"):
+        raise ValueError(f"{task!r} is a source world; kind='target' needs a target task such as 'Hopper-gravity-0.5'")
+    return task
+
+
+def dataset_path(
+    task: str,
+    kind: str = "source",
+    n_transitions: int | None = None,
+    seed: int = 0,
+    finetune_steps: int | None = None,
+    root: str | None = None,
+) -> str:
+    """Where :func:`load` keeps the dataset with these settings (it may not exist yet).
+
+    For ``kind="source"`` any task of a robot maps to that robot's source data.
+    """
+    from odrl_envs.datasets.collection import DEFAULT_FINETUNE_STEPS
+
+    name = _canonical(task, kind)
+    root = root or data_dir()
+    if kind == "source":
+        n = DEFAULT_SOURCE_TRANSITIONS if n_transitions is None else int(n_transitions)
+        return os.path.join(root, "source", f"{name}_n{n}_seed{int(seed)}.hdf5")
+    n = DEFAULT_TARGET_TRANSITIONS if n_transitions is None else int(n_transitions)
+    ft = DEFAULT_FINETUNE_STEPS if finetune_steps is None else int(finetune_steps)
+    return os.path.join(root, "target", f"{name}_n{n}_ft{ft}_seed{int(seed)}.hdf5")
+
+
+def _expected(kind: str, task: str, n: int, seed: int, ft: int | None) -> dict[str, Any]:
+    expected = {"task": task, "kind": kind, "n_transitions": n, "seed": seed}
+    if kind == "target":
+        expected["finetune_steps"] = ft
+    return expected
+
+
+def load(
+    task: str,
+    kind: str = "source",
+    *,
+    path: str | None = None,
+    n_transitions: int | None = None,
+    seed: int = 0,
+    finetune_steps: int | None = None,
+    build: bool = True,
+    policy_dir: str | None = None,
+    root: str | None = None,
+    progress: bool = True,
+) -> Dataset:
+    """A validated dataset for ``task``.
+
+    * ``path`` given: that file (this package's format, a D4RL ``*-medium-v2.hdf5`` or an ODRL
+      ``{env}_{level}_{quality}.hdf5``), validated against the task; nothing is built.
+    * otherwise the store's file for (task, kind, n_transitions, seed, finetune_steps) under
+      ``root`` (default :func:`data_dir`). When absent and ``build`` is true it is collected
+      (a message and a progress bar), written atomically and returned; ``build=False`` raises
+      ``FileNotFoundError`` with the command that builds it.
+
+    ``kind="source"``: ``{Robot}-source`` data of ``task``'s robot (default 1,000,000
+    transitions). ``kind="target"``: ``task``'s target data (default 5,000 transitions,
+    ``finetune_steps`` default :data:`~odrl_envs.datasets.collection.DEFAULT_FINETUNE_STEPS`).
+    Env counts are the collectors' defaults, so a stored file is a function of its name's settings.
+    Raises :class:`DatasetError` for a stored file that is corrupt or was made with other
+    settings; such a file is left in place for the user to inspect or delete.
+    """
+    from odrl_envs.datasets.collection import DEFAULT_FINETUNE_STEPS
+
+    name = _canonical(task, kind)
+    if path is not None:
+        from odrl_envs.datasets.readers import read_any
+
+        return read_any(os.fspath(path), task=name)
+
+    n = int(n_transitions if n_transitions is not None else (DEFAULT_SOURCE_TRANSITIONS if kind == "source" else DEFAULT_TARGET_TRANSITIONS))
+    ft = int(DEFAULT_FINETUNE_STEPS if finetune_steps is None else finetune_steps) if kind == "target" else None
+    file = dataset_path(name, kind, n, seed, ft, root=root)
+    if os.path.exists(file):
+        try:
+            ds = read_dataset(file, task=name)
+        except DatasetError as exc:
+            raise DatasetError(f"{exc}\nThe data store did not use or overwrite it; delete {file} to rebuild it.") from None
+        for key, want in _expected(kind, name, n, seed, ft).items():
+            if ds.metadata.get(key) != want:
+                raise DatasetError(
+                    f"{file}: metadata {key}={ds.metadata.get(key)!r}; expected {want!r} for this request. The file was "
+                    f"not made with these settings; delete it to rebuild"
+                )
+        return ds
+
+    command = _command(name, kind, n, seed, ft)
+    if not build:
+        raise FileNotFoundError(f"no {kind} dataset for {name} at {file}; build it with `{command}` or pass build=True")
+    print(f"odrl_envs: building the {kind} dataset of {name} ({n} transitions, seed {seed}) -> {file}", file=sys.stderr)
+    if kind == "source":
+        from odrl_envs.datasets.collection import DEFAULT_SOURCE_ENVS, collect_source
+
+        ds = collect_source(name, n, seed=seed, n_envs=DEFAULT_SOURCE_ENVS, policy_dir=policy_dir, progress=progress)
+    else:
+        from odrl_envs.datasets.collection import collect_target
+
+        ds = collect_target(name, n, finetune_steps=ft, seed=seed, policy_dir=policy_dir, progress=progress)
+    ds.metadata = write_dataset(file, ds, ds.metadata)
+    return ds
+
+
+def _command(task: str, kind: str, n: int, seed: int, ft: int | None) -> str:
+    if kind == "source":
+        return f"python -m odrl_envs.collect source --robot {task.split('-')[0]} --transitions {n} --seed {seed}"
+    return f"python -m odrl_envs.collect target --task {task} --transitions {n} --finetune-steps {ft} --seed {seed}"
