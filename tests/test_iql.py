@@ -1,0 +1,133 @@
+"""IQL learner: learns the known best action, masks terminals, mixes datasets, resumes exactly."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from cedge_agent.iql import IQL, IQLConfig, MixedSampler, fit_normalizer, train_iql, validate_dataset
+
+SMALL = IQLConfig(hidden_dim=64, max_steps=1500, eval_every=0, log_every=500, checkpoint_every=500, batch_size=128)
+
+
+def bandit(n: int, seed: int) -> dict[str, np.ndarray]:
+    """One-step problem: actions are +-0.5 at random; +0.5 pays 1 when s0 > 0, -0.5 pays 1 when s0 < 0."""
+    rng = np.random.default_rng(seed)
+    obs = rng.normal(size=(n, 3)).astype(np.float32) * np.array([1.0, 5.0, 0.1], np.float32) + 2.0
+    obs[:, 0] -= 2.0
+    act = rng.choice([-0.5, 0.5], size=(n, 1)).astype(np.float32)
+    rew = (np.sign(act[:, 0]) == np.sign(obs[:, 0])).astype(np.float32)
+    return {
+        "observations": obs,
+        "actions": act,
+        "rewards": rew,
+        "next_observations": rng.normal(size=(n, 3)).astype(np.float32) * 3 + 5,
+        "terminals": np.ones(n, bool),
+        "timeouts": np.zeros(n, bool),
+    }
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    torch.set_num_threads(1)
+    run = tmp_path_factory.mktemp("iql")
+    learner = train_iql([bandit(4000, 0)], run, SMALL, progress=False, export=False)
+    return learner, run
+
+
+def test_learns_the_better_action(trained):
+    learner, _ = trained
+    test = bandit(500, 1)["observations"]
+    test = test[np.abs(test[:, 0]) > 0.2]
+    actions = learner.predict(test, deterministic=True)[0][:, 0]
+    assert np.mean(np.sign(actions) == np.sign(test[:, 0])) > 0.97
+    # the AWR optimum for expectile 0.7 / beta 3 sits near +-0.46 (the better action is +-0.5)
+    assert np.median(np.abs(actions)) == pytest.approx(0.46, abs=0.08)
+
+
+def test_terminal_transitions_have_q_equal_reward(trained):
+    """Every transition is terminal, so Q must regress on r alone (a masking bug adds gamma * V(s'))."""
+    learner, _ = trained
+    data = bandit(400, 2)
+    packed = learner.pack_transitions(data)
+    o, a = learner.obs_dim, learner.act_dim
+    with torch.no_grad():
+        q = learner.q(torch.cat((packed[:, :o], packed[:, o : o + a]), 1)).mean(0).numpy()
+    far = np.abs(data["observations"][:, 0]) > 0.3
+    assert np.abs(q[far] - data["rewards"][far]).mean() < 0.1
+
+
+def test_run_dir_contents(trained):
+    _, run = trained
+    assert (run / "config.json").exists() and (run / "iql_final.pt").exists() and (run / "checkpoint.pt").exists()
+    rows = list(csv.DictReader(open(run / "log.csv")))
+    assert [int(r["step"]) for r in rows] == [500, 1000, 1500]
+    assert all(np.isfinite(float(r["q_loss"])) for r in rows)
+    loaded = IQL.load(run / "iql_final.pt")
+    obs = bandit(10, 3)["observations"]
+    np.testing.assert_array_equal(loaded.predict(obs)[0], trained[0].predict(obs)[0])
+
+
+def test_resume_continues_exactly(tmp_path):
+    torch.set_num_threads(1)
+    cfg = dataclasses.replace(SMALL, max_steps=60, log_every=20, checkpoint_every=30)
+    data = [bandit(500, 0), bandit(300, 5)]
+    straight = train_iql(data, tmp_path / "a", cfg, batch_sizes=[32, 16], progress=False, export=False)
+    # first half, then a second call resumes from the step-30 checkpoint
+    half = dataclasses.replace(cfg, max_steps=30)
+    train_iql(data, tmp_path / "b", half, batch_sizes=[32, 16], progress=False, export=False)
+    # the checkpoint of a max_steps=30 run is refused by a max_steps=60 config ...
+    with pytest.raises(ValueError, match="other data, config"):
+        train_iql(data, tmp_path / "b", cfg, batch_sizes=[32, 16], progress=False, export=False)
+    # ... so resume from the straight run's own step-30 state instead: rerun it and stop at 30
+    state = torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=True)
+    assert state["step"] == 60
+    mid = tmp_path / "c"
+    partial = train_iql(data, mid, cfg, batch_sizes=[32, 16], progress=False, export=False, stop_at_step=30)
+    assert partial.step == 30
+    resumed = train_iql(data, mid, cfg, batch_sizes=[32, 16], progress=False, export=False)
+    for p, q in zip(straight.actor.parameters(), resumed.actor.parameters()):
+        torch.testing.assert_close(p, q, rtol=0, atol=1e-6)
+    for p, q in zip(straight.q_target.parameters(), resumed.q_target.parameters()):
+        torch.testing.assert_close(p, q, rtol=0, atol=1e-6)
+    steps = [int(r["step"]) for r in csv.DictReader(open(mid / "log.csv"))]
+    assert steps == [20, 40, 60]
+
+
+def test_mixed_sampler_draws_the_stated_batch_per_dataset():
+    a = torch.zeros(100, 4)
+    b = torch.ones(7, 4)
+    s = MixedSampler([a, b], [10, 5], seed=0)
+    batch = s.sample()
+    assert batch.shape == (15, 4)
+    assert torch.all(batch[:10] == 0) and torch.all(batch[10:] == 1)
+
+
+def test_normalizer_is_the_batch_mixture():
+    d1 = {"observations": np.zeros((10, 2), np.float32)}
+    d2 = {"observations": np.full((1000, 2), 2.0, np.float32)}
+    mean, std = fit_normalizer([d1, d2], [256, 256])
+    np.testing.assert_allclose(mean, [1.0, 1.0], atol=1e-6)  # equal batch shares, whatever the sizes
+    np.testing.assert_allclose(std, [1.0, 1.0], atol=1e-6)
+    _, std = fit_normalizer([d1], [1], std_min=1e-3)
+    assert np.all(std == np.float32(1e-3))
+
+
+def test_bad_input_is_named():
+    data = bandit(10, 0)
+    del data["next_observations"]
+    with pytest.raises(KeyError, match="next_observations"):
+        validate_dataset(data, "target")
+    data = bandit(10, 0)
+    data["rewards"][3] = np.nan
+    with pytest.raises(ValueError, match="rewards holds non-finite"):
+        validate_dataset(data, "target")
+    with pytest.raises(ValueError, match="expectile"):
+        IQLConfig(expectile=1.5)
+    learner = IQL(3, 1, SMALL)
+    with pytest.raises(ValueError, match="observation shape"):
+        learner.predict(np.zeros(4, np.float32))
