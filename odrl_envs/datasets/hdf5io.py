@@ -164,11 +164,6 @@ def validate_arrays(data: Mapping[str, Any], task: str | None = None, source: st
                     raise DatasetError(f"{source}: key {key!r} must hold only 0/1 (or bool); got dtype {arr.dtype}")
                 arr = arr.astype(bool)
         out[key] = arr
-    if out["next_observations"].shape[1] != out["observations"].shape[1]:
-        raise DatasetError(
-            f"{source}: key 'next_observations' has width {out['next_observations'].shape[1]}; expected "
-            f"{out['observations'].shape[1]} (the width of 'observations')"
-        )
     if task is not None:
         obs_dim, act_dim = task_dims(task)
         for key, want in (("observations", obs_dim), ("next_observations", obs_dim), ("actions", act_dim)):
@@ -176,6 +171,11 @@ def validate_arrays(data: Mapping[str, Any], task: str | None = None, source: st
                 raise DatasetError(
                     f"{source}: key {key!r} has width {out[key].shape[1]}; task {task!r} expects {want}"
                 )
+    if out["next_observations"].shape[1] != out["observations"].shape[1]:
+        raise DatasetError(
+            f"{source}: key 'next_observations' has width {out['next_observations'].shape[1]}; expected "
+            f"{out['observations'].shape[1]} (the width of 'observations')"
+        )
     return out
 
 
