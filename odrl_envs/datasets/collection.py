@@ -114,6 +114,18 @@ def rollout(
         "next_observations": np.zeros((n_envs, horizon, obs_dim), np.float32),
         "terminals": np.zeros((n_envs, horizon), bool),
     }
+    # Batches of a few rows: one torch thread is fastest, and extra threads stall on busy cores.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _rollout_loop(policy, envs, env_id, n_transitions, seed, buf, progress, desc)
+    finally:
+        torch.set_num_threads(threads)
+        envs.close()
+
+
+def _rollout_loop(policy, envs, env_id, n_transitions, seed, buf, progress, desc):
+    n_envs = envs.num_envs
     length = np.zeros(n_envs, np.int64)
     rows = np.arange(n_envs)
     finished: list[dict[str, np.ndarray]] = []
@@ -155,7 +167,6 @@ def rollout(
         obs = next_obs
         bar.update(n_envs)
     bar.close()
-    envs.close()
     cut = [take(i, truncated_at_end=True) for i in range(n_envs) if length[i] > 0]
     episodes = finished + cut
     arrays = {key: np.concatenate([ep[key] for ep in episodes]) for key in episodes[0]}

@@ -1,0 +1,164 @@
+"""Collection end to end with a real SAC behaviour policy, determinism, and the data store."""
+
+import os
+
+import gymnasium
+import numpy as np
+import pytest
+from safetensors.torch import save_file
+
+import odrl_envs  # noqa: F401
+from odrl_envs import collect
+from odrl_envs.datasets import DatasetError, dataset_path, iter_episodes, load, read_dataset
+from odrl_envs.datasets import behaviour as B
+from odrl_envs.datasets.collection import BatchedActor, collect_source, collect_target, rollout
+from odrl_envs.scores import normalized_score
+
+ROBOT = "HalfCheetah"
+SHIPPED = os.path.join(B.POLICY_DIR, ROBOT, B.WEIGHTS_FILE)
+
+
+@pytest.fixture(scope="module")
+def policy_dir(tmp_path_factory):
+    """The shipped HalfCheetah policy once it exists; until then a freshly initialised SAC
+    exported through the behaviour module's own checkpoint -> export path."""
+    if os.path.exists(SHIPPED):
+        return os.path.dirname(SHIPPED)
+    root = tmp_path_factory.mktemp("policy")
+    config = B.BehaviourConfig(robot=ROBOT, seed=0, buffer_size=1_000)
+    run_dir = os.path.join(root, "run")
+    os.makedirs(run_dir)
+    model = B._build_sac(config, gymnasium.make(B.source_env_id(ROBOT)))
+    state = {"wall_time_s": 0.0, "candidate": {"timesteps": 0, "score": 0.0, "returns": [0.0]}, "done": True}
+    save_file(B.policy_tensors(model), os.path.join(run_dir, "candidate.safetensors"))
+    B._save_checkpoint(run_dir, model, state)
+    B.export_policy(config, run_dir, os.path.join(root, "export"))
+    return os.path.join(root, "export")
+
+
+@pytest.fixture(scope="module")
+def source_2000(policy_dir):
+    return collect_source(ROBOT, 2_000, seed=3, n_envs=2, policy_dir=policy_dir, progress=False)
+
+
+def test_source_collection_end_to_end(source_2000, policy_dir, tmp_path):
+    ds = source_2000
+    assert ds.n_transitions == 2_000 and ds["observations"].shape == (2_000, 17) and ds["actions"].shape == (2_000, 6)
+    # HalfCheetah never terminates: two envs give two whole 1000-step episodes ending in timeouts.
+    episodes = list(iter_episodes(ds))
+    assert [len(e["rewards"]) for e in episodes] == [1_000, 1_000]
+    assert not ds["terminals"].any() and ds["timeouts"].sum() == 2
+    # Successors inside an episode are the next stored observation.
+    for e in episodes:
+        np.testing.assert_array_equal(e["next_observations"][:-1], e["observations"][1:])
+    meta = ds.metadata
+    returns = [e["rewards"].astype(np.float64).sum() for e in episodes]
+    assert meta["return_mean"] == pytest.approx(np.mean(returns), rel=1e-5)
+    assert meta["normalized_score"] == pytest.approx(normalized_score("HalfCheetah-source", np.mean(returns)), rel=1e-5)
+    assert meta["behaviour_sha256"] == B.file_sha256(os.path.join(policy_dir, B.WEIGHTS_FILE))
+    assert meta["kind"] == "source" and meta["seed"] == 3 and meta["n_complete_episodes"] == 2
+    # Actions are stochastic: not the policy's deterministic (tanh(mean)) actions.
+    model, _ = B.load_behaviour_policy(ROBOT, policy_dir=policy_dir)
+    mean_actions = BatchedActor(model, deterministic=True)(ds["observations"][:50])
+    assert np.abs(mean_actions - ds["actions"][:50]).max() > 1e-2
+    # Rewards and successors are the simulator's: replay the first steps of episode 0.
+    env = gymnasium.make("HalfCheetah-source")
+    obs, _ = env.reset(seed=3)
+    np.testing.assert_allclose(obs, ds["observations"][0], atol=1e-6)
+    for t in range(20):
+        obs, reward, *_ = env.step(ds["actions"][t])
+        np.testing.assert_allclose(obs, ds["next_observations"][t], atol=1e-4)
+        assert reward == pytest.approx(ds["rewards"][t], rel=1e-4, abs=1e-5)
+    # And it writes and reads back validated.
+    path = str(tmp_path / "s.hdf5")
+    from odrl_envs.datasets import write_dataset
+
+    write_dataset(path, ds, ds.metadata)
+    assert read_dataset(path, task="HalfCheetah-gravity-0.5").n_transitions == 2_000
+
+
+def test_collection_is_deterministic_under_a_seed(source_2000, policy_dir):
+    again = collect_source(ROBOT, 2_000, seed=3, n_envs=2, policy_dir=policy_dir, progress=False)
+    for key in source_2000:
+        np.testing.assert_array_equal(again[key], source_2000[key])
+    other = collect_source(ROBOT, 2_000, seed=4, n_envs=2, policy_dir=policy_dir, progress=False)
+    assert not np.array_equal(other["observations"], source_2000["observations"])
+
+
+def test_budget_cut_mid_episode_is_marked_timeout():
+    env = gymnasium.make("Hopper-source")
+    low, high = env.action_space.low, env.action_space.high
+    rng = np.random.default_rng(0)
+
+    def random_policy(obs):  # Hopper falls within ~20-60 steps under random actions
+        return rng.uniform(low, high, (len(obs), len(low))).astype(np.float32)
+
+    arrays, stats = rollout(random_policy, "Hopper-source", 333, n_envs=3, seed=0, progress=False)
+    assert len(arrays["rewards"]) == 333
+    ends = arrays["terminals"] | arrays["timeouts"]
+    assert ends[-1] and arrays["terminals"].sum() == len(stats["returns"])
+    # Every episode ends with exactly one flag; the ones cut by the budget end as timeouts.
+    for e in iter_episodes(arrays):
+        assert (e["terminals"] | e["timeouts"]).sum() == 1 and (e["terminals"][-1] or e["timeouts"][-1])
+    assert stats["n_cut_episodes"] >= 1
+    assert arrays["timeouts"].sum() == stats["n_cut_episodes"]  # no time limit reached in 333 steps
+
+
+@pytest.mark.skipif("HalfCheetah-gravity-0.5" not in gymnasium.registry, reason="target worlds not registered")
+def test_target_collection_without_finetuning_acts_in_the_target_world(policy_dir):
+    ds = collect_target("HalfCheetah-gravity-0.5", 1_000, finetune_steps=0, seed=0, policy_dir=policy_dir, progress=False)
+    meta = ds.metadata
+    assert meta["kind"] == "target" and meta["task"] == "HalfCheetah-gravity-0.5" and meta["finetune_steps"] == 0
+    assert meta["quality_detail"]["finetune_steps"] == 0
+    # The source policy as is: its weights hash equals the hash of the shipped tensors.
+    model, _ = B.load_behaviour_policy(ROBOT, policy_dir=policy_dir)
+    from odrl_envs.datasets.collection import _tensors_sha256
+
+    assert meta["collecting_policy_sha256"] == _tensors_sha256(model)
+    # Dynamics are the target's: replaying in the source world diverges, in the target it matches.
+    target, source = gymnasium.make("HalfCheetah-gravity-0.5"), gymnasium.make("HalfCheetah-source")
+    obs_t, _ = target.reset(seed=0)
+    source.reset(seed=0)
+    np.testing.assert_allclose(obs_t, ds["observations"][0], atol=1e-6)
+    for t in range(30):
+        o_t, *_ = target.step(ds["actions"][t])
+        o_s, *_ = source.step(ds["actions"][t])
+    np.testing.assert_allclose(o_t, ds["next_observations"][29], atol=1e-4)
+    assert np.abs(o_s - ds["next_observations"][29]).max() > 1e-3
+
+
+def test_store_builds_once_then_reads_and_never_overwrites_a_corrupt_file(policy_dir, tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("ODRL_DATA_DIR", str(tmp_path))
+    with pytest.raises(FileNotFoundError, match="collect source --robot HalfCheetah --transitions 1500"):
+        load("HalfCheetah-gravity-0.5", "source", n_transitions=1_500, build=False)
+    ds = load("HalfCheetah-gravity-0.5", "source", n_transitions=1_500, policy_dir=policy_dir, progress=False)
+    path = dataset_path("HalfCheetah", "source", 1_500, 0)
+    assert path.startswith(str(tmp_path)) and os.path.exists(path)
+    assert "building the source dataset" in capsys.readouterr().err
+    mtime = os.path.getmtime(path)
+    again = load("HalfCheetah-source", "source", n_transitions=1_500, policy_dir=policy_dir)
+    assert os.path.getmtime(path) == mtime and "building" not in capsys.readouterr().err
+    np.testing.assert_array_equal(again["actions"], ds["actions"])
+    # A user-supplied path is read, validated against the task, and nothing is built.
+    assert load("HalfCheetah-gravity-0.5", "source", path=path).n_transitions == 1_500
+    with pytest.raises(DatasetError, match="expects 11"):
+        load("Hopper-gravity-0.5", "source", path=path)
+    # Truncate the stored file: reported, left as it is, not rebuilt.
+    blob = open(path, "rb").read()
+    with open(path, "wb") as f:
+        f.write(blob[: len(blob) // 3])
+    with pytest.raises(DatasetError, match="delete .* to rebuild"):
+        load("HalfCheetah-source", "source", n_transitions=1_500, policy_dir=policy_dir)
+    assert os.path.getsize(path) == len(blob) // 3
+
+
+def test_cli_source_prints_what_it_wrote_and_refuses_to_overwrite(policy_dir, tmp_path, capsys):
+    out = str(tmp_path / "cli.hdf5")
+    argv = ["source", "--robot", ROBOT, "--transitions", "1000", "--n-envs", "1", "--policy-dir", policy_dir, "--out", out]
+    assert collect.main(argv) == 0
+    printed = capsys.readouterr().out
+    ds = read_dataset(out)
+    assert out in printed and "1000 transitions, 1 episodes" in printed
+    assert f"{ds.metadata['return_mean']:.1f}" in printed and "normalized score" in printed
+    with pytest.raises(SystemExit, match="--overwrite"):
+        collect.main(argv)
