@@ -1,0 +1,135 @@
+"""Synthetic data: terminal rules vs gymnasium, exact two-stage filtering, segment cutting, generation."""
+
+from __future__ import annotations
+
+import gymnasium
+import numpy as np
+import pytest
+
+import odrl_envs  # noqa: F401
+from cedge_agent.synthetic import (
+    SyntheticConfig,
+    generate_synthetic,
+    n_kept,
+    segments_to_transitions,
+    terminal_rule,
+    two_stage_filter,
+)
+
+
+@pytest.mark.parametrize("task", ["Hopper-source", "Walker2d-source", "Ant-source", "HalfCheetah-source", "Hopper-gravity-2.0"])
+def test_terminal_rule_matches_env_terminations(task):
+    env = gymnasium.make(task)
+    rule = terminal_rule(task)
+    rng = np.random.default_rng(0)
+    next_obs, terminated = [], []
+    u = env.unwrapped
+    for ep in range(12):
+        obs, _ = env.reset(seed=ep)
+        if ep % 2 == 1:  # start from a kicked state so that unhealthy states (and ant flips) occur
+            qpos = u.data.qpos.copy() + rng.normal(0, 0.4, u.model.nq)
+            qvel = u.data.qvel.copy() + rng.normal(0, 4.0, u.model.nv)
+            if task.startswith("Ant"):
+                qpos[2] = rng.uniform(0.1, 1.2)
+            u.set_state(qpos, qvel)
+        for _ in range(60):
+            obs, _, term, trunc, _ = env.step(env.action_space.sample())
+            next_obs.append(obs)
+            terminated.append(term)
+            if term or trunc:
+                break
+    env.close()
+    got = rule(np.asarray(next_obs))
+    np.testing.assert_array_equal(got, np.asarray(terminated))
+    if not task.startswith("HalfCheetah"):
+        assert any(terminated) and not all(terminated)  # both outcomes were exercised
+
+
+def test_two_stage_filter_keeps_exact_fractions_in_energy_order():
+    rng = np.random.default_rng(0)
+    e1, e2 = rng.normal(size=1000), rng.normal(size=1000)
+    kept = two_stage_filter(e1, e2, keep_domain=0.1, keep_return=0.5)
+    assert len(kept) == 50 and len(set(kept.tolist())) == 50
+    stage1 = np.argsort(e1)[:100]
+    assert set(kept) <= set(stage1)  # only the 10 % lowest domain energies survive stage 1
+    assert set(kept) == set(stage1[np.argsort(e2[stage1])[:50]])  # and the lower half of their E2
+    assert np.all(np.diff(e2[kept]) >= 0)  # returned in return-energy order
+    assert len(two_stage_filter(e1, e2, 0.3, 0.2)) == 60
+    assert len(two_stage_filter(e1[:7], e2[:7], 1.0, 1.0)) == 7
+    assert n_kept(3, 0.1) == 1 and n_kept(0, 0.5) == 0
+    with pytest.raises(ValueError, match="fraction"):
+        two_stage_filter(e1, e2, keep_domain=0.0)
+
+
+def test_non_finite_energies_rank_last():
+    e1 = np.array([np.nan, 1.0, 2.0, 3.0])
+    e2 = np.array([-10.0, 0.0, 0.0, 0.0])
+    assert 0 not in two_stage_filter(e1, e2, 0.75, 1.0)
+
+
+def test_segments_to_transitions_cut_and_terminals():
+    b, h = 3, 5
+    obs = np.arange(b * h * 2, dtype=np.float32).reshape(b, h, 2)
+    act = -np.arange(b * h, dtype=np.float32).reshape(b, h, 1)
+    obs[1, 2, 0] = -100.0  # segment 1: s_2 unhealthy -> transition t=1 is terminal, t=2, 3 dropped
+    t = segments_to_transitions(obs, act, rule=lambda s2: s2[:, 0] < -50)
+    assert len(t["observations"]) == 4 + 2 + 4
+    np.testing.assert_array_equal(t["observations"][:4], obs[0, :4])
+    np.testing.assert_array_equal(t["next_observations"][:4], obs[0, 1:])
+    np.testing.assert_array_equal(t["actions"][:4], act[0, :4])
+    np.testing.assert_array_equal(t["terminals"], [0, 0, 0, 0, 0, 1, 0, 0, 0, 0])
+    np.testing.assert_array_equal(t["timeouts"], [0, 0, 0, 1, 0, 0, 0, 0, 0, 1])
+    np.testing.assert_array_equal(t["segment_index"], [0] * 4 + [1] * 2 + [2] * 4)
+
+
+def _rollout_segments(task: str, n: int, h: int, seed: int):
+    """Segments of true rollouts of `task` under random actions (what a perfect sampler would give)."""
+    env = gymnasium.make(task)
+    rng = np.random.default_rng(seed)
+    obs_out, act_out = [], []
+    for i in range(n):
+        obs, _ = env.reset(seed=seed * 1000 + i)
+        so, sa = [], []
+        for _ in range(h):
+            a = rng.uniform(-1, 1, env.action_space.shape).astype(np.float32)
+            so.append(obs), sa.append(a)
+            obs, *_ = env.step(a)
+        obs_out.append(so), act_out.append(sa)
+    env.close()
+    return np.asarray(obs_out, np.float32), np.asarray(act_out, np.float32)
+
+
+def test_generation_pipeline_writes_dataset_with_quality(tmp_path):
+    from odrl_envs.datasets.hdf5io import read_dataset
+
+    target, h = "HalfCheetah-gravity-0.5", 4
+    calls = []
+
+    def sample_fn(n, seed):  # samples from the target world itself: dynamics error must be ~0
+        calls.append(n)
+        return _rollout_segments(target, n, h, seed)
+
+    def energy_fn(o, a):  # any per-segment scores; the filter's order is tested above
+        return -o[:, :, 8].mean(1), -o[:, -1, 8]
+
+    src_o, src_a = _rollout_segments("HalfCheetah-source", 20, h, 7)
+    src = segments_to_transitions(src_o, src_a)
+    cfg = SyntheticConfig(budget_transitions=120, batch_segments=16, keep_domain=0.5, keep_return=0.5, quality_transitions=60)
+    arrays, meta = generate_synthetic(
+        target, sample_fn, energy_fn, lambda s, a, s2: s2[:, 8] - 0.1 * np.square(a).sum(1), cfg,
+        out_path=str(tmp_path / "syn.hdf5"), source_data=src, progress=False, verbose=False,
+    )
+    assert sum(calls) * (h - 1) >= 120 and calls[-1] <= 16
+    n_seg = sum(calls)
+    assert meta["stats"]["n_segments_kept"] == n_kept(n_kept(n_seg, 0.5), 0.5)
+    assert arrays["observations"].shape == (meta["stats"]["n_segments_kept"] * (h - 1), 17)
+    assert arrays["actions"].shape[1] == 6 and arrays["rewards"].shape == (len(arrays["observations"]),)
+    assert all(np.isfinite(arrays[k]).all() for k in ("observations", "actions", "rewards", "next_observations"))
+    q = meta["synthetic_quality"]
+    assert q["guided_filtered_dynamics_rmse"] < 1e-4 and q["guided_dynamics_rmse"] < 1e-4
+    assert q["source_replayed_dynamics_rmse"] > 100 * q["guided_dynamics_rmse"]
+    back = read_dataset(str(tmp_path / "syn.hdf5"))
+    assert back.metadata["kind"] == "synthetic" and back.metadata["task"] == target
+    assert back.metadata["stats"]["horizon"] == h
+    np.testing.assert_array_equal(back["observations"], arrays["observations"])
+    assert back["timeouts"].sum() == meta["stats"]["n_segments_kept"]  # one short episode per segment
