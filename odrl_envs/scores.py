@@ -30,6 +30,10 @@ def normalized_score(task: str, episode_return):
     `task` may be a canonical id (`HalfCheetah-gravity-0.5`) or ODRL's spelling
     (`halfcheetah-gravity-0.5`). `episode_return` may be a scalar or an array; the result has
     the same shape (a Python float for a scalar).
+
+    Raises:
+        odrl_envs.UnknownTaskError (a KeyError and a ValueError): `task` is not a task id; the
+            message lists the closest valid ids.
     """
     table = reference_scores()
     key = _canonical(task)
