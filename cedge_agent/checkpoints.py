@@ -1,0 +1,129 @@
+"""Safe persistence: JSON + safetensors artifacts, weights-only training checkpoints, atomic writes.
+
+Nothing here unpickles arbitrary objects: tensors go through safetensors, training checkpoints
+through ``torch.load(weights_only=True)``, metadata through JSON.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+
+
+def _tmp_path(path: str) -> str:
+    d = os.path.dirname(os.path.abspath(path))
+    os.makedirs(d, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-" + os.path.basename(path) + "-", dir=d)
+    os.close(fd)
+    return tmp
+
+
+def atomic_write_text(path: str, text: str) -> None:
+    """Write text to ``path`` via a temporary file and os.replace (never a half file)."""
+    tmp = _tmp_path(path)
+    try:
+        with open(tmp, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def save_json(path: str, obj: Any) -> None:
+    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True))
+
+
+def load_json(path: str) -> Any:
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path}: file not found (expected a JSON file written by cedge_agent)")
+    with open(path, encoding="utf-8") as f:
+        return json.load(f)
+
+
+def save_tensors(path: str, tensors: Mapping[str, torch.Tensor]) -> None:
+    """Atomically save a flat name -> tensor dict as safetensors (tensors moved to CPU, contiguous)."""
+    tmp = _tmp_path(path)
+    try:
+        save_file({k: v.detach().to("cpu").contiguous() for k, v in tensors.items()}, tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def load_tensors(path: str, device: str | torch.device = "cpu") -> dict[str, torch.Tensor]:
+    """Load a safetensors file and check every floating tensor is finite."""
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path}: tensor file not found (expected a .safetensors written by cedge_agent)")
+    tensors = load_file(path, device=str(device))
+    for k, v in tensors.items():
+        if v.is_floating_point() and not torch.isfinite(v).all():
+            raise ValueError(f"{path}: tensor {k!r} holds non-finite values; the file is corrupt, retrain or re-save it")
+    return tensors
+
+
+def check_state_dict(module: torch.nn.Module, state: Mapping[str, torch.Tensor], what: str) -> None:
+    """Fail clearly when ``state`` does not match ``module``'s parameter names and shapes."""
+    own = module.state_dict()
+    missing = sorted(set(own) - set(state))
+    extra = sorted(set(state) - set(own))
+    if missing or extra:
+        raise ValueError(f"{what}: weights do not match the network (missing {missing[:5]}, unexpected {extra[:5]}); "
+                         "the file was written for another architecture/config")
+    for k, v in own.items():
+        if tuple(v.shape) != tuple(state[k].shape):
+            raise ValueError(f"{what}: tensor {k!r} has shape {tuple(state[k].shape)}, the network expects "
+                             f"{tuple(v.shape)}; the file was written for another observation size or config")
+
+
+def save_training_state(path: str, state: Mapping[str, Any]) -> None:
+    """Atomically save a resumable training checkpoint (tensors, numbers, strings, nested dicts only)."""
+    tmp = _tmp_path(path)
+    try:
+        torch.save(dict(state), tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def load_training_state(path: str, device: str | torch.device = "cpu") -> dict[str, Any]:
+    """Load a checkpoint written by :func:`save_training_state` without unpickling code."""
+    return torch.load(path, map_location=device, weights_only=True)
+
+
+def hash_tensors(tensors: Mapping[str, torch.Tensor], extra: Any = None) -> str:
+    """SHA-256 (hex, 16 chars) over sorted names, dtypes, shapes and bytes, plus optional JSON ``extra``."""
+    h = hashlib.sha256()
+    for k in sorted(tensors):
+        v = tensors[k].detach().to("cpu").contiguous()
+        h.update(k.encode())
+        h.update(str(v.dtype).encode())
+        h.update(str(tuple(v.shape)).encode())
+        h.update(v.view(torch.uint8).numpy().tobytes() if v.numel() else b"")
+    if extra is not None:
+        h.update(json.dumps(extra, sort_keys=True).encode())
+    return h.hexdigest()[:16]
+
+
+def hash_arrays(data: Mapping[str, np.ndarray]) -> str:
+    """SHA-256 (hex, 16 chars) of a dict of numpy arrays (a dataset's content hash)."""
+    h = hashlib.sha256()
+    for k in sorted(data):
+        v = np.ascontiguousarray(np.asarray(data[k]))
+        h.update(k.encode())
+        h.update(str(v.dtype).encode())
+        h.update(str(v.shape).encode())
+        h.update(v.tobytes())
+    return h.hexdigest()[:16]

@@ -1,0 +1,286 @@
+"""Networks: temporal U-Net (denoiser), half U-Net (return energy), MLPs, Gaussian policy.
+
+Shapes: trajectories are (B, H, C) with C = obs_dim + act_dim (per step [s_t, a_t]); the
+convolutions run over H with C as channels. Noise levels k are FLOAT tensors of shape (B,)
+(k = 0 is clean, k = T pure noise).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+class SinusoidalPosEmb(nn.Module):
+    """Sinusoidal embedding of a continuous noise level.
+
+    The level is cast to float and rescaled to [0, 1000] (``scale = 1000 / T``) before the
+    sin/cos features, so all ``dim/2`` frequencies vary over the schedule. (Feeding an integer
+    step into a frequency table that is itself computed in integer arithmetic makes every
+    frequency but the first zero: a fault of public reference code this avoids.)
+    """
+
+    def __init__(self, dim: int, scale: float = 1.0) -> None:
+        super().__init__()
+        if dim % 2 or dim < 4:
+            raise ValueError(f"time embedding dim must be even and >= 4, got {dim}")
+        half = dim // 2
+        freqs = torch.exp(-math.log(10000.0) * torch.arange(half, dtype=torch.float32) / (half - 1))
+        self.register_buffer("freqs", freqs, persistent=False)
+        self.scale = float(scale)
+
+    def forward(self, k: torch.Tensor) -> torch.Tensor:
+        """(B,) noise levels -> (B, dim)."""
+        arg = (k.float() * self.scale)[:, None] * self.freqs[None, :]
+        return torch.cat([arg.sin(), arg.cos()], dim=-1)
+
+
+class TemporalConv(nn.Conv1d):
+    """'Same'-padded, stride-1 Conv1d on (B, L, C) tensors, computed as one matmul over the taps.
+
+    Taps that can only ever see zero padding (kernel wider than 2L - 1) are dropped, which is
+    exact and saves most of the work at the deep, short levels (H = 4 -> L = 2, 1). The weight
+    keeps the nn.Conv1d layout (C_out, C_in, K).
+    """
+
+    def __init__(self, c_in: int, c_out: int, kernel: int) -> None:
+        if kernel % 2 == 0:
+            raise ValueError(f"kernel size must be odd, got {kernel}")
+        super().__init__(c_in, c_out, kernel, padding=kernel // 2)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, L, C_in) -> (B, L, C_out)."""
+        length = x.shape[1]
+        c = self.kernel_size[0] // 2
+        r = min(c, length - 1)
+        w = self.weight[:, :, c - r : c + r + 1]
+        if r == 0:
+            return F.linear(x, w[:, :, 0], self.bias)
+        xp = F.pad(x, (0, 0, r, r))
+        cols = torch.cat([xp[:, j : j + length] for j in range(2 * r + 1)], dim=-1)
+        return F.linear(cols, w.permute(0, 2, 1).reshape(w.shape[0], -1), self.bias)
+
+
+class TemporalDown(nn.Conv1d):
+    """Conv1d(C, C, 3, stride=2, padding=1) on (B, L, C): L -> ceil(L / 2)."""
+
+    def __init__(self, channels: int) -> None:
+        super().__init__(channels, channels, 3, stride=2, padding=1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        l_out = (x.shape[1] - 1) // 2 + 1
+        xp = F.pad(x, (0, 0, 1, 1))
+        cols = torch.cat([xp[:, j : j + 2 * (l_out - 1) + 1 : 2] for j in range(3)], dim=-1)
+        return F.linear(cols, self.weight.permute(0, 2, 1).reshape(self.out_channels, -1), self.bias)
+
+
+class TemporalUp(nn.ConvTranspose1d):
+    """ConvTranspose1d(C, C, 4, stride=2, padding=1) on (B, L, C): L -> 2L, as two matmuls.
+
+    out[2m] = W1' x[m] + W3' x[m-1] and out[2m+1] = W2' x[m] + W0' x[m+1] (W_j' = weight[:, :, j]^T).
+    """
+
+    def __init__(self, channels: int) -> None:
+        super().__init__(channels, channels, 4, stride=2, padding=1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b, length, c = x.shape
+        w = self.weight  # (C_in, C_out, 4)
+        xp = F.pad(x, (0, 0, 1, 1))
+        prev, cur, nxt = xp[:, :length], xp[:, 1 : length + 1], xp[:, 2:]
+        even = F.linear(torch.cat([cur, prev], -1), torch.cat([w[:, :, 1].T, w[:, :, 3].T], 1), self.bias)
+        odd = F.linear(torch.cat([cur, nxt], -1), torch.cat([w[:, :, 2].T, w[:, :, 0].T], 1), self.bias)
+        return torch.stack([even, odd], dim=2).reshape(b, 2 * length, self.out_channels)
+
+
+class GroupNormBLC(nn.GroupNorm):
+    """GroupNorm over (B, L, C) tensors; statistics in float32 even under bfloat16 autocast."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        # the native kernel on a transposed view is ~5x faster than a var_mean over strided groups
+        y = F.group_norm(x.float().transpose(1, 2), self.num_groups, self.weight, self.bias, self.eps)
+        return y.transpose(1, 2)
+
+
+class Conv1dBlock(nn.Module):
+    """Conv1d -> GroupNorm -> Mish, on (B, L, C)."""
+
+    def __init__(self, c_in: int, c_out: int, kernel: int, n_groups: int) -> None:
+        super().__init__()
+        self.conv = TemporalConv(c_in, c_out, kernel)
+        self.norm = GroupNormBLC(n_groups, c_out)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.mish(self.norm(self.conv(x)))
+
+
+class ResidualTemporalBlock(nn.Module):
+    """Two Conv1dBlocks with the time embedding added in between, plus a residual 1x1 conv."""
+
+    def __init__(self, c_in: int, c_out: int, emb_dim: int, kernel: int, n_groups: int) -> None:
+        super().__init__()
+        self.block1 = Conv1dBlock(c_in, c_out, kernel, n_groups)
+        self.block2 = Conv1dBlock(c_out, c_out, kernel, n_groups)
+        self.time = nn.Sequential(nn.Mish(), nn.Linear(emb_dim, c_out))
+        self.res = TemporalConv(c_in, c_out, 1) if c_in != c_out else nn.Identity()
+
+    def forward(self, x: torch.Tensor, emb: torch.Tensor) -> torch.Tensor:
+        """x (B, L, C_in), emb (B or 1, E) -> (B, L, C_out)."""
+        h = self.block1(x) + self.time(emb)[:, None, :]
+        return self.block2(h) + self.res(x)
+
+
+def _time_mlp(dim: int, scale: float) -> nn.Module:
+    return nn.Sequential(SinusoidalPosEmb(dim, scale), nn.Linear(dim, dim * 4), nn.Mish(), nn.Linear(dim * 4, dim))
+
+
+def _check_groups(channels: tuple[int, ...], n_groups: int) -> None:
+    for c in channels:
+        if c % n_groups:
+            raise ValueError(f"channel width {c} is not divisible by GroupNorm groups {n_groups}")
+
+
+class TemporalUnet(nn.Module):
+    """The Diffuser-style temporal U-Net denoiser D(tau_k, k) -> tau_0 estimate.
+
+    Input (B, H, C) trajectory and (B, H, 1) known-mask channel (1 where the first state is
+    inpainted), output (B, H, C). Channels per level are ``channels`` (compounded multipliers);
+    each level has two residual temporal blocks and halves H (stride-2 conv) except the last.
+    """
+
+    def __init__(
+        self, horizon: int, transition_dim: int, channels: tuple[int, ...], time_dim: int = 32,
+        kernel: int = 5, n_groups: int = 8, n_timesteps: int = 20, cond_channel: bool = True,
+    ) -> None:
+        super().__init__()
+        _check_groups(channels, n_groups)
+        self.horizon, self.transition_dim, self.cond_channel = horizon, transition_dim, cond_channel
+        c_in0 = transition_dim + (1 if cond_channel else 0)
+        dims = (c_in0, *channels)
+        in_out = list(zip(dims[:-1], dims[1:]))
+        self.time_mlp = _time_mlp(time_dim, 1000.0 / n_timesteps)
+        self.downs, self.ups = nn.ModuleList(), nn.ModuleList()
+        n = len(in_out)
+        for i, (ci, co) in enumerate(in_out):
+            last = i == n - 1
+            self.downs.append(nn.ModuleList([
+                ResidualTemporalBlock(ci, co, time_dim, kernel, n_groups),
+                ResidualTemporalBlock(co, co, time_dim, kernel, n_groups),
+                TemporalDown(co) if not last else nn.Identity(),
+            ]))
+        mid = channels[-1]
+        self.mid1 = ResidualTemporalBlock(mid, mid, time_dim, kernel, n_groups)
+        self.mid2 = ResidualTemporalBlock(mid, mid, time_dim, kernel, n_groups)
+        # As in Diffuser: each up level concatenates the skip of the same length and up-samples;
+        # the full-length skip of the first level is not used.
+        for ci, co in reversed(in_out[1:]):
+            self.ups.append(nn.ModuleList([
+                ResidualTemporalBlock(co * 2, ci, time_dim, kernel, n_groups),
+                ResidualTemporalBlock(ci, ci, time_dim, kernel, n_groups),
+                TemporalUp(ci),
+            ]))
+        self.final = nn.Sequential(Conv1dBlock(channels[0], channels[0], kernel, n_groups),
+                                   TemporalConv(channels[0], transition_dim, 1))
+        if horizon % (2 ** (n - 1)):  # skip lengths must line up after up-sampling
+            raise ValueError(f"horizon {horizon} must be divisible by 2^{n - 1} for {n} U-Net levels")
+
+    def forward(self, x: torch.Tensor, k: torch.Tensor, known: torch.Tensor | None = None) -> torch.Tensor:
+        """x (B, H, C), k (B,) or (1,) float levels, known (B, H, 1) mask or None -> (B, H, C)."""
+        emb = self.time_mlp(k)
+        if self.cond_channel:
+            if known is None:
+                known = torch.zeros_like(x[..., :1])
+            x = torch.cat([x, known.to(x.dtype)], dim=-1)
+        h = x
+        skips = []
+        for r1, r2, down in self.downs:
+            h = r2(r1(h, emb), emb)
+            skips.append(h)
+            h = down(h)
+        h = self.mid2(self.mid1(h, emb), emb)
+        for r1, r2, up in self.ups:
+            h = torch.cat([h, skips.pop()], dim=-1)
+            h = up(r2(r1(h, emb), emb))
+        return self.final(h)
+
+
+class HalfUnet(nn.Module):
+    """The encoder half of the U-Net plus an MLP head: (B, H, C), k (B,) -> scalar (B,).
+
+    Used for the return energy (kernel 3), with the noise level as input.
+    """
+
+    def __init__(
+        self, horizon: int, transition_dim: int, channels: tuple[int, ...], time_dim: int = 32,
+        kernel: int = 3, n_groups: int = 8, n_timesteps: int = 20,
+    ) -> None:
+        super().__init__()
+        _check_groups(channels, n_groups)
+        dims = (transition_dim, *channels)
+        self.time_mlp = _time_mlp(time_dim, 1000.0 / n_timesteps)
+        self.blocks = nn.ModuleList()
+        for i, (ci, co) in enumerate(zip(dims[:-1], dims[1:])):
+            last = i == len(channels) - 1
+            self.blocks.append(nn.ModuleList([
+                ResidualTemporalBlock(ci, co, time_dim, kernel, n_groups),
+                ResidualTemporalBlock(co, co, time_dim, kernel, n_groups),
+                TemporalDown(co) if not last else nn.Identity(),
+            ]))
+        mid = channels[-1]
+        mid2 = max(mid // 2, n_groups)
+        self.mid1 = ResidualTemporalBlock(mid, mid2, time_dim, kernel, n_groups)
+        self.mid_down = TemporalDown(mid2)
+        length = horizon
+        for _ in range(len(channels) - 1):
+            length = (length + 1) // 2
+        length = (length + 1) // 2  # mid_down
+        fc = mid2 * length
+        self.head = nn.Sequential(nn.Linear(fc + time_dim, fc // 2 if fc >= 64 else 32), nn.Mish(),
+                                  nn.Linear(fc // 2 if fc >= 64 else 32, 1))
+
+    def forward(self, x: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        emb = self.time_mlp(k)
+        h = x
+        for r1, r2, down in self.blocks:
+            h = down(r2(r1(h, emb), emb))
+        h = self.mid_down(self.mid1(h, emb))
+        emb = emb.expand(h.shape[0], -1)
+        return self.head(torch.cat([h.flatten(1), emb], dim=-1)).squeeze(-1)
+
+
+def mlp(d_in: int, hidden: int, d_out: int, n_hidden: int = 2) -> nn.Sequential:
+    """Linear-ReLU MLP with ``n_hidden`` hidden layers of width ``hidden``."""
+    layers: list[nn.Module] = []
+    d = d_in
+    for _ in range(n_hidden):
+        layers += [nn.Linear(d, hidden), nn.ReLU()]
+        d = hidden
+    layers.append(nn.Linear(d, d_out))
+    return nn.Sequential(*layers)
+
+
+class GaussianPolicy(nn.Module):
+    """Diagonal Gaussian pi(a|s) = N(mu(s), diag(sigma(s)^2)), two hidden layers.
+
+    Unsquashed on purpose: its log-density is smooth everywhere, so its gradient stays bounded
+    when guidance evaluates it on noisy actions outside the action box.
+    """
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 256, min_log_std: float = -5.0, max_log_std: float = 2.0) -> None:
+        super().__init__()
+        self.trunk = mlp(obs_dim, hidden, 2 * act_dim)
+        self.act_dim, self.min_log_std, self.max_log_std = act_dim, min_log_std, max_log_std
+
+    def forward(self, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(..., obs) -> mean (..., act), log_std (..., act)."""
+        mu, log_std = self.trunk(s).chunk(2, dim=-1)
+        return mu, log_std.clamp(self.min_log_std, self.max_log_std)
+
+    def log_prob(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """(..., obs), (..., act) -> (...,) log pi(a|s), nats."""
+        mu, log_std = self(s)
+        z = (a - mu) * torch.exp(-log_std)
+        return (-0.5 * z.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
