@@ -107,7 +107,7 @@ def hash_tensors(tensors: Mapping[str, torch.Tensor], extra: Any = None) -> str:
     """SHA-256 (hex, 16 chars) over sorted names, dtypes, shapes and bytes, plus optional JSON ``extra``."""
     h = hashlib.sha256()
     for k in sorted(tensors):
-        v = tensors[k].detach().to("cpu").contiguous()
+        v = tensors[k].detach().to("cpu").contiguous().reshape(-1)
         h.update(k.encode())
         h.update(str(v.dtype).encode())
         h.update(str(tuple(v.shape)).encode())
@@ -127,3 +127,25 @@ def hash_arrays(data: Mapping[str, np.ndarray]) -> str:
         h.update(str(v.shape).encode())
         h.update(v.tobytes())
     return h.hexdigest()[:16]
+
+
+class CsvLog:
+    """Append-only CSV training log that survives resumption.
+
+    On resume, rows with ``step`` beyond the checkpoint's step (written after the last checkpoint of
+    a crashed run) are dropped so the log never holds two histories.
+    """
+
+    def __init__(self, path: str, fields: list[str], resume_step: int = 0) -> None:
+        self.path, self.fields = path, list(fields)
+        rows: list[str] = []
+        if resume_step > 0 and os.path.isfile(path):
+            with open(path, encoding="utf-8") as f:
+                lines = f.read().splitlines()
+            if lines and lines[0].split(",") == self.fields:
+                rows = [ln for ln in lines[1:] if ln and int(float(ln.split(",")[0])) <= resume_step]
+        atomic_write_text(path, "\n".join([",".join(self.fields), *rows]) + "\n")
+
+    def write(self, **values: Any) -> None:
+        with open(self.path, "a", encoding="utf-8") as f:
+            f.write(",".join(f"{values.get(k, '')}" for k in self.fields) + "\n")

@@ -1,0 +1,279 @@
+"""Noise schedule, the training loss, and the trajectory prior (plus its training).
+
+Conventions: steps k = 1..T; index 0 of every schedule tensor is the clean level
+(abar_0 = 1, beta_0 = 0). tau_k = sqrt(abar_k) tau_0 + sqrt(1 - abar_k) eps. The denoiser predicts
+tau_0. The first state is inpainted (held at its clean value) in all but ``uncond_prob`` of each
+training batch; a known-mask channel tells the network which samples are conditioned, so one prior
+serves both planning (inpainted s_0) and unconditioned synthetic generation.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import os
+from collections.abc import Mapping
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+from tqdm.auto import tqdm
+
+from cedge_agent.checkpoints import (
+    CsvLog, check_state_dict, hash_tensors, load_json, load_tensors, load_training_state, save_json,
+    save_tensors, save_training_state,
+)
+from cedge_agent.config import CEDGEConfig, PriorConfig, prior_config_from_dict
+from cedge_agent.data import GaussianNormalizer, SegmentDataset
+from cedge_agent.nets import TemporalUnet
+
+PRIOR_JSON, PRIOR_TENSORS = "prior.json", "prior.safetensors"
+
+
+class CosineSchedule:
+    """Discrete cosine schedule (Nichol & Dhariwal 2021) with T steps; all tensors (T + 1,).
+
+    abar_k = f(k) / f(0), f(k) = cos(((k / T) + s) / (1 + s) * pi / 2)^2, beta_k = 1 - abar_k / abar_{k-1}
+    clipped to [0, 0.999]; posterior variance sigma_k^2 = beta_k (1 - abar_{k-1}) / (1 - abar_k).
+    """
+
+    def __init__(self, n_timesteps: int, s: float = 0.008, device: str | torch.device = "cpu") -> None:
+        if n_timesteps < 1:
+            raise ValueError(f"n_timesteps must be >= 1, got {n_timesteps}")
+        T = n_timesteps
+        k = np.arange(T + 1, dtype=np.float64)
+        f = np.cos(((k / T) + s) / (1 + s) * math.pi / 2) ** 2
+        abar = f / f[0]
+        betas = np.zeros(T + 1)
+        betas[1:] = np.clip(1 - abar[1:] / abar[:-1], 0.0, 0.999)
+        alphas = 1 - betas
+        abar = np.cumprod(alphas)  # re-derive after clipping so everything is consistent
+        post_var = np.zeros(T + 1)
+        post_var[2:] = betas[2:] * (1 - abar[1:-1]) / (1 - abar[2:])  # sigma_1 = 0 (abar_0 = 1)
+        self.n_timesteps = T
+        as_t = lambda a: torch.as_tensor(a, dtype=torch.float32, device=device)  # noqa: E731
+        self.betas, self.alphas, self.abar = as_t(betas), as_t(alphas), as_t(abar)
+        self.sqrt_abar, self.sqrt_one_minus_abar = as_t(np.sqrt(abar)), as_t(np.sqrt(1 - abar))
+        self.sqrt_alphas = as_t(np.sqrt(alphas))
+        self.posterior_var = as_t(post_var)
+        self.posterior_std = as_t(np.sqrt(post_var))
+
+    def sampling_steps(self) -> list[int]:
+        """The reverse steps T, T-1, ..., 1: each index exactly once (no repeated last step)."""
+        return list(range(self.n_timesteps, 0, -1))
+
+    def q_sample(self, x0: torch.Tensor, k: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        """Noise x0 (B, H, C) to integer levels k (B,) with noise (B, H, C)."""
+        return self.sqrt_abar[k][:, None, None] * x0 + self.sqrt_one_minus_abar[k][:, None, None] * noise
+
+
+def first_state_mask(batch: int, horizon: int, obs_dim: int, transition_dim: int, cond: torch.Tensor | None,
+                     device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """Masks for inpainting s_0: (B, H, C) bool 'known' over entries, (B, H, 1) float known-channel.
+
+    ``cond`` (B,) bool selects the conditioned samples (None = all).
+    """
+    m = torch.zeros(batch, horizon, transition_dim, dtype=torch.bool, device=device)
+    m[:, 0, :obs_dim] = True
+    ch = torch.zeros(batch, horizon, 1, device=device)
+    ch[:, 0] = 1.0
+    if cond is not None:
+        m = m & cond[:, None, None]
+        ch = ch * cond[:, None, None].float()
+    return m, ch
+
+
+class TrajectoryPrior(nn.Module):
+    """The trained denoiser with its schedule, normalizer and provenance.
+
+    ``denoise(x_k, k, known)``: (B, H, C) normalized noisy segments, (B,) or (1,) float levels,
+    (B, H, 1) known channel -> (B, H, C) estimate of tau_0.
+    """
+
+    def __init__(self, config: PriorConfig, obs_dim: int, act_dim: int, normalizer: GaussianNormalizer,
+                 data_hash: str = "", steps_trained: int = 0) -> None:
+        super().__init__()
+        if normalizer.dim != obs_dim:
+            raise ValueError(f"normalizer has {normalizer.dim} dims but obs_dim is {obs_dim}")
+        self.config, self.obs_dim, self.act_dim = config, int(obs_dim), int(act_dim)
+        self.data_hash, self.steps_trained = data_hash, int(steps_trained)
+        self.model = TemporalUnet(config.horizon, obs_dim + act_dim, config.channels(), config.time_emb_dim,
+                                  config.kernel_size, config.n_groups, config.n_timesteps)
+        self.register_buffer("norm_mean", normalizer.mean.clone())
+        self.register_buffer("norm_std", normalizer.std.clone())
+
+    @property
+    def horizon(self) -> int:
+        return self.config.horizon
+
+    @property
+    def transition_dim(self) -> int:
+        return self.obs_dim + self.act_dim
+
+    @property
+    def device(self) -> torch.device:
+        return self.norm_mean.device
+
+    @property
+    def normalizer(self) -> GaussianNormalizer:
+        return GaussianNormalizer(self.norm_mean, self.norm_std)
+
+    def schedule(self) -> CosineSchedule:
+        return CosineSchedule(self.config.n_timesteps, self.config.cosine_s, self.device)
+
+    def denoise(self, x: torch.Tensor, k: torch.Tensor, known: torch.Tensor | None = None) -> torch.Tensor:
+        return self.model(x, k, known)
+
+    def metadata(self) -> dict:
+        return {"kind": "cedge-prior", "config": dataclasses.asdict(self.config), "obs_dim": self.obs_dim,
+                "act_dim": self.act_dim, "data_hash": self.data_hash, "steps_trained": self.steps_trained}
+
+    def tensors(self) -> dict[str, torch.Tensor]:
+        return {k: v for k, v in self.state_dict().items()}
+
+    def content_hash(self) -> str:
+        """Hash of weights, normalizer and architecture: energies record it to refuse other priors."""
+        meta = self.metadata()
+        meta.pop("steps_trained")
+        return hash_tensors(self.tensors(), extra=meta)
+
+    def save(self, directory: str) -> str:
+        """Write ``prior.json`` + ``prior.safetensors`` into ``directory``; returns the content hash."""
+        os.makedirs(directory, exist_ok=True)
+        h = self.content_hash()
+        save_tensors(os.path.join(directory, PRIOR_TENSORS), self.tensors())
+        save_json(os.path.join(directory, PRIOR_JSON), {**self.metadata(), "content_hash": h})
+        return h
+
+    @classmethod
+    def load(cls, directory: str, device: str | torch.device = "cpu") -> "TrajectoryPrior":
+        meta = load_json(os.path.join(directory, PRIOR_JSON))
+        if meta.get("kind") != "cedge-prior":
+            raise ValueError(f"{directory}: not a CEDGE prior (kind={meta.get('kind')!r})")
+        tensors = load_tensors(os.path.join(directory, PRIOR_TENSORS))
+        norm = GaussianNormalizer(tensors["norm_mean"], tensors["norm_std"])
+        prior = cls(prior_config_from_dict(meta["config"]), meta["obs_dim"], meta["act_dim"], norm,
+                    meta.get("data_hash", ""), meta.get("steps_trained", 0))
+        check_state_dict(prior, tensors, f"{directory}/{PRIOR_TENSORS}")
+        prior.load_state_dict(tensors)
+        if prior.content_hash() != meta["content_hash"]:
+            raise ValueError(f"{directory}: prior content hash {prior.content_hash()} != recorded "
+                             f"{meta['content_hash']}; the files were modified or mixed, re-save the prior")
+        return prior.to(device).eval()
+
+
+def prior_loss(prior: TrajectoryPrior, x0: torch.Tensor, generator: torch.Generator | None = None,
+               uncond_prob: float | None = None) -> torch.Tensor:
+    """||D(tau_k, k) - tau_0||^2 over the entries that are not inpainted; x0 (B, H, C) normalized."""
+    b = x0.shape[0]
+    sched = _schedule_cache(prior)
+    p = prior.config.uncond_prob if uncond_prob is None else uncond_prob
+    k = torch.randint(1, sched.n_timesteps + 1, (b,), generator=generator, device=x0.device)
+    noise = torch.randn(x0.shape, generator=generator, device=x0.device)
+    cond = torch.rand(b, generator=generator, device=x0.device) >= p
+    known, ch = first_state_mask(b, prior.horizon, prior.obs_dim, prior.transition_dim, cond, x0.device)
+    xk = torch.where(known, x0, sched.q_sample(x0, k, noise))
+    pred = prior.denoise(xk, k.float(), ch)
+    free = (~known).float()
+    return ((pred - x0).pow(2) * free).sum() / free.sum()
+
+
+def _schedule_cache(prior: TrajectoryPrior) -> CosineSchedule:
+    s = getattr(prior, "_sched", None)
+    if s is None or s.betas.device != prior.device:
+        s = prior.schedule()
+        object.__setattr__(prior, "_sched", s)
+    return s
+
+
+def _ema_update(ema: nn.Module, model: nn.Module, decay: float, n: int) -> None:
+    d = min(decay, (1 + n) / (10 + n))
+    with torch.no_grad():
+        for pe, pm in zip(ema.parameters(), model.parameters()):
+            pe.lerp_(pm, 1 - d)
+        for be, bm in zip(ema.buffers(), model.buffers()):
+            be.copy_(bm)
+
+
+def train_prior(
+    source: SegmentDataset | Mapping[str, np.ndarray],
+    config: CEDGEConfig,
+    run_dir: str,
+    device: str | torch.device = "cpu",
+    steps: int | None = None,
+    resume: bool = True,
+    progress: bool = True,
+) -> TrajectoryPrior:
+    """Train the trajectory prior on source data; returns the EMA prior (also saved to ``run_dir/prior``).
+
+    ``source``: a D4RL-layout dict (the normalizer is fitted on it) or a SegmentDataset of horizon
+    ``config.prior.horizon``. ``steps`` overrides ``config.prior.steps`` (the step budget).
+    Writes ``run_dir/prior_train.csv`` (step, loss, lr), a resumable weights-only checkpoint
+    ``run_dir/prior_ckpt.pt`` every ``ckpt_every`` steps, and ``run_dir/config.json``.
+    With ``resume`` an existing checkpoint for the same config and data continues where it stopped.
+    """
+    pc = config.prior
+    device = torch.device(device)
+    if not isinstance(source, SegmentDataset):
+        source = SegmentDataset(source, pc.horizon, device=device, name="source dataset")
+    if source.horizon != pc.horizon:
+        raise ValueError(f"source segments have H={source.horizon}, config.prior.horizon={pc.horizon}")
+    source_dev = source if source.device == device else None
+    if source_dev is None:
+        raise ValueError(f"source dataset lives on {source.device}, training device is {device}; build it with device={device}")
+    total = int(pc.steps if steps is None else steps)
+    os.makedirs(run_dir, exist_ok=True)
+    save_json(os.path.join(run_dir, "config.json"), config.to_dict())
+    torch.manual_seed(config.seed)
+    prior = TrajectoryPrior(pc, source.obs_dim, source.act_dim, source.normalizer, source.content_hash).to(device)
+    ema = copy.deepcopy(prior).eval()
+    opt = torch.optim.AdamW(prior.parameters(), lr=pc.lr, weight_decay=pc.weight_decay, betas=pc.betas)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(total, 1))
+    gen = torch.Generator(device=device)
+    gen.manual_seed(config.seed)
+    ckpt_path = os.path.join(run_dir, "prior_ckpt.pt")
+    start = 0
+    ident = {"config": config.to_json(), "data_hash": source.content_hash, "total": total}
+    if resume and os.path.isfile(ckpt_path):
+        st = load_training_state(ckpt_path, device)
+        if st["ident"] != ident:
+            raise ValueError(f"{ckpt_path}: checkpoint is from another config/dataset/step budget; "
+                             "use a fresh run_dir or resume=False")
+        prior.load_state_dict(st["model"])
+        ema.load_state_dict(st["ema"])
+        opt.load_state_dict(st["opt"])
+        sched.load_state_dict(st["sched"])
+        gen.set_state(st["gen"].cpu())
+        start = int(st["step"])
+    log = CsvLog(os.path.join(run_dir, "prior_train.csv"), ["step", "loss", "lr"], resume_step=start)
+    prior.train()
+    bar = tqdm(range(start, total), initial=start, total=total, desc="prior", disable=not progress)
+    run_loss, n_loss = torch.zeros((), device=device), 0
+    for step in bar:
+        x0, _, _ = source.sample_segments(pc.batch_size, gen)
+        loss = prior_loss(prior, x0, gen)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if pc.grad_clip:
+            nn.utils.clip_grad_norm_(prior.parameters(), pc.grad_clip)
+        opt.step()
+        sched.step()
+        _ema_update(ema, prior, pc.ema_decay, step)
+        run_loss += loss.detach()
+        n_loss += 1
+        done = step + 1
+        if done % pc.log_every == 0 or done == total:
+            val = float(run_loss) / n_loss  # host sync only at logging time
+            log.write(step=done, loss=f"{val:.6f}", lr=f"{sched.get_last_lr()[0]:.3e}")
+            bar.set_postfix(loss=f"{val:.4f}")
+            run_loss.zero_()
+            n_loss = 0
+        if done % pc.ckpt_every == 0 or done == total:
+            save_training_state(ckpt_path, {"ident": ident, "step": done, "model": prior.state_dict(),
+                                            "ema": ema.state_dict(), "opt": opt.state_dict(),
+                                            "sched": sched.state_dict(), "gen": gen.get_state()})
+    ema.steps_trained = total
+    ema.save(os.path.join(run_dir, "prior"))
+    return ema.eval()

@@ -1,0 +1,281 @@
+"""The three per-target energies and their training.
+
+Every energy maps a batch of NORMALIZED segments x (B, H, obs+act) (observations normalized by the
+prior's normalizer, actions in env scale) and a float noise level k ((B,) or (1,)) to per-sample
+energies (B,); lower is better. Guidance uses h = -grad_x E.
+
+- Domain E1(tau) = sum_{t<H-1} [log p(src|s,a,s') - log p(trg|s,a,s') - log p(src|s,a) + log p(trg|s,a)]
+  with s' = s_{t+1} of the segment (the last step has no successor inside the segment). Each
+  classifier emits one logit z = log p(trg|.) - log p(src|.), so E1 = sum_t (z_sa - z_sas).
+  The two classifiers are trained separately by binary cross-entropy, 64 source + 64 target.
+- Return E2(tau, k) = -J(tau): a half U-Net regressing the discounted segment return
+  sum_{t<H} gamma^t r_t (or, with ``return_target="rtg"``, the discounted return-to-go from the
+  segment's first step to its episode's end) from the noised segment tau_k and k. Trained on
+  32 source + 32 target segments per step, k ~ U{0..T} (k = 0 clean), first state inpainted as in
+  sampling; the target is standardized and E2 is reported back in reward units.
+- Policy E3(tau) = -sum_t log pi(a_t|s_t): a Gaussian behaviour policy fitted to source (s, a) by
+  maximum likelihood. (The spec writes sum_t log pi; as an energy to be MINIMIZED the sign must be
+  negative so that guidance pulls toward behaviour-like actions, consistent with E2 = -J.)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from collections.abc import Mapping
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+from tqdm.auto import tqdm
+
+from cedge_agent.checkpoints import (
+    CsvLog, check_state_dict, hash_tensors, load_json, load_tensors, load_training_state, save_json,
+    save_tensors, save_training_state,
+)
+from cedge_agent.config import CEDGEConfig, EnergyConfig
+from cedge_agent.data import SegmentDataset
+from cedge_agent.diffusion import TrajectoryPrior, first_state_mask
+from cedge_agent.nets import GaussianPolicy, HalfUnet, mlp
+
+ENERGY_JSON, ENERGY_TENSORS = "energies.json", "energies.safetensors"
+
+
+class DomainEnergy(nn.Module):
+    """Two source-vs-target classifiers on (s, a, s') and (s, a); logits are log p(trg)/p(src)."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 256) -> None:
+        super().__init__()
+        self.obs_dim = obs_dim
+        self.clf_sas = mlp(2 * obs_dim + act_dim, hidden, 1)
+        self.clf_sa = mlp(obs_dim + act_dim, hidden, 1)
+
+    def logits(self, s: torch.Tensor, a: torch.Tensor, s2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(..., obs), (..., act), (..., obs) -> z_sas (...), z_sa (...)."""
+        sa = torch.cat([s, a], -1)
+        return self.clf_sas(torch.cat([sa, s2], -1)).squeeze(-1), self.clf_sa(sa).squeeze(-1)
+
+    def forward(self, x: torch.Tensor, k: torch.Tensor | None = None) -> torch.Tensor:
+        od = self.obs_dim
+        z_sas, z_sa = self.logits(x[:, :-1, :od], x[:, :-1, od:], x[:, 1:, :od])
+        return (z_sa - z_sas).float().sum(-1)
+
+    def loss(self, src: tuple[torch.Tensor, ...], trg: tuple[torch.Tensor, ...]) -> torch.Tensor:
+        s = torch.cat([src[0], trg[0]]), torch.cat([src[1], trg[1]]), torch.cat([src[2], trg[2]])
+        y = torch.cat([torch.zeros(len(src[0])), torch.ones(len(trg[0]))]).to(s[0].device)
+        z_sas, z_sa = self.logits(*s)
+        return F.binary_cross_entropy_with_logits(z_sas, y) + F.binary_cross_entropy_with_logits(z_sa, y)
+
+
+class ReturnEnergy(nn.Module):
+    """E2(x, k) = -J_hat(x, k) in reward units; J_hat is a half U-Net on standardized targets."""
+
+    def __init__(self, horizon: int, transition_dim: int, channels: tuple[int, ...], time_dim: int,
+                 kernel: int, n_groups: int, n_timesteps: int) -> None:
+        super().__init__()
+        self.net = HalfUnet(horizon, transition_dim, channels, time_dim, kernel, n_groups, n_timesteps)
+        self.register_buffer("ret_mean", torch.zeros(()))
+        self.register_buffer("ret_std", torch.ones(()))
+
+    def predict_return(self, x: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        return self.net(x, k).float() * self.ret_std + self.ret_mean
+
+    def forward(self, x: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        return -self.predict_return(x, k)
+
+
+class PolicyEnergy(nn.Module):
+    """E3(x) = -sum_t log pi(a_t | s_t) with a Gaussian behaviour policy."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 256, min_log_std: float = -5.0,
+                 max_log_std: float = 2.0) -> None:
+        super().__init__()
+        self.obs_dim = obs_dim
+        self.policy = GaussianPolicy(obs_dim, act_dim, hidden, min_log_std, max_log_std)
+
+    def forward(self, x: torch.Tensor, k: torch.Tensor | None = None) -> torch.Tensor:
+        return -self.policy.log_prob(x[..., : self.obs_dim], x[..., self.obs_dim :]).float().sum(-1)
+
+
+class EnergySet(nn.Module):
+    """The three energies of one target world, tied to the prior they were trained against."""
+
+    def __init__(self, config: EnergyConfig, prior: TrajectoryPrior, source_hash: str = "", target_hash: str = "",
+                 task: str = "", steps_trained: int = 0) -> None:
+        super().__init__()
+        if prior.horizon < 2:
+            raise ValueError("the domain energy needs segments of at least 2 steps (horizon >= 2)")
+        pc = prior.config
+        self.config = config
+        self.obs_dim, self.act_dim, self.horizon = prior.obs_dim, prior.act_dim, prior.horizon
+        self.prior_hash, self.source_hash, self.target_hash = prior.content_hash(), source_hash, target_hash
+        self.task, self.steps_trained = task, int(steps_trained)
+        self.domain = DomainEnergy(self.obs_dim, self.act_dim, config.hidden)
+        self.ret = ReturnEnergy(pc.horizon, prior.transition_dim, pc.channels(), pc.time_emb_dim,
+                                config.return_kernel_size, pc.n_groups, pc.n_timesteps)
+        self.policy = PolicyEnergy(self.obs_dim, self.act_dim, config.hidden, config.policy_min_log_std,
+                                   config.policy_max_log_std)
+        self._prior_cfg = dataclasses.asdict(pc)
+
+    def metadata(self) -> dict:
+        return {"kind": "cedge-energies", "config": dataclasses.asdict(self.config), "prior_hash": self.prior_hash,
+                "prior_config": self._prior_cfg, "obs_dim": self.obs_dim, "act_dim": self.act_dim,
+                "source_hash": self.source_hash, "target_hash": self.target_hash, "task": self.task,
+                "steps_trained": self.steps_trained}
+
+    def content_hash(self) -> str:
+        meta = self.metadata()
+        meta.pop("steps_trained")
+        return hash_tensors(dict(self.state_dict()), extra=meta)
+
+    def check_prior(self, prior: TrajectoryPrior) -> None:
+        """Refuse a prior other than the one these energies were trained against."""
+        if prior.obs_dim != self.obs_dim or prior.act_dim != self.act_dim:
+            raise ValueError(f"energies are for obs_dim={self.obs_dim}, act_dim={self.act_dim} but the prior has "
+                             f"obs_dim={prior.obs_dim}, act_dim={prior.act_dim}: they belong to another robot/task")
+        h = prior.content_hash()
+        if h != self.prior_hash:
+            raise ValueError(f"energies were trained against prior {self.prior_hash}, not against this prior {h}; "
+                             "retrain the energies with this prior (train_energies) or load the matching prior")
+
+    def save(self, directory: str) -> str:
+        os.makedirs(directory, exist_ok=True)
+        h = self.content_hash()
+        save_tensors(os.path.join(directory, ENERGY_TENSORS), dict(self.state_dict()))
+        save_json(os.path.join(directory, ENERGY_JSON), {**self.metadata(), "content_hash": h})
+        return h
+
+    @classmethod
+    def load(cls, directory: str, prior: TrajectoryPrior, device: str | torch.device = "cpu") -> "EnergySet":
+        """Load energies and check they were trained against ``prior`` (content hash and sizes)."""
+        meta = load_json(os.path.join(directory, ENERGY_JSON))
+        if meta.get("kind") != "cedge-energies":
+            raise ValueError(f"{directory}: not a CEDGE energy set (kind={meta.get('kind')!r})")
+        if meta["obs_dim"] != prior.obs_dim or meta["act_dim"] != prior.act_dim:
+            raise ValueError(f"{directory}: energies are for obs_dim={meta['obs_dim']}, act_dim={meta['act_dim']} "
+                             f"but the prior has obs_dim={prior.obs_dim}, act_dim={prior.act_dim}")
+        if meta["prior_hash"] != prior.content_hash():
+            raise ValueError(f"{directory}: energies were trained against prior {meta['prior_hash']}, "
+                             f"not against the given prior {prior.content_hash()}; load the matching prior or retrain")
+        es = cls(EnergyConfig(**meta["config"]), prior, meta["source_hash"], meta["target_hash"],
+                 meta.get("task", ""), meta.get("steps_trained", 0))
+        tensors = load_tensors(os.path.join(directory, ENERGY_TENSORS))
+        check_state_dict(es, tensors, f"{directory}/{ENERGY_TENSORS}")
+        es.load_state_dict(tensors)
+        if es.content_hash() != meta["content_hash"]:
+            raise ValueError(f"{directory}: energy content hash mismatch; the files were modified or mixed")
+        return es.to(device).eval()
+
+
+def return_loss(energies: EnergySet, prior: TrajectoryPrior, x0: torch.Tensor, target: torch.Tensor,
+                generator: torch.Generator | None = None) -> torch.Tensor:
+    """MSE of the standardized return regression on segments noised to k ~ U{0..T}."""
+    sched = prior.schedule() if not hasattr(energies, "_sched") else energies._sched
+    b = x0.shape[0]
+    k = torch.randint(0, sched.n_timesteps + 1, (b,), generator=generator, device=x0.device)
+    noise = torch.randn(x0.shape, generator=generator, device=x0.device)
+    cond = torch.rand(b, generator=generator, device=x0.device) >= prior.config.uncond_prob
+    known, _ = first_state_mask(b, prior.horizon, prior.obs_dim, prior.transition_dim, cond, x0.device)
+    xk = torch.where(known, x0, sched.q_sample(x0, k, noise))
+    r = energies.ret
+    return F.mse_loss(r.net(xk, k.float()), (target - r.ret_mean) / r.ret_std)
+
+
+def train_energies(
+    source: SegmentDataset | Mapping[str, np.ndarray],
+    target: SegmentDataset | Mapping[str, np.ndarray],
+    prior: TrajectoryPrior | str,
+    config: CEDGEConfig,
+    run_dir: str,
+    device: str | torch.device = "cpu",
+    steps: int | None = None,
+    resume: bool = True,
+    progress: bool = True,
+    task: str = "",
+) -> EnergySet:
+    """Train the domain, return and policy energies of one target against ``prior``.
+
+    ``source``/``target``: D4RL-layout dicts or SegmentDatasets normalized with the prior's
+    normalizer. ``prior``: a TrajectoryPrior or the directory it was saved to. ``steps`` overrides
+    ``config.energy.steps``. All three energies take one optimizer step per training step.
+    Writes ``run_dir/energies_train.csv`` (step, domain_loss, return_loss, policy_nll),
+    a resumable checkpoint ``run_dir/energies_ckpt.pt`` and the artifact ``run_dir/energies``.
+    """
+    ec = config.energy
+    device = torch.device(device)
+    if isinstance(prior, str):
+        prior = TrajectoryPrior.load(prior, device)
+    prior = prior.to(device).eval()
+    H = prior.horizon
+    datasets = []
+    for d, name in ((source, "source dataset"), (target, "target dataset")):
+        if not isinstance(d, SegmentDataset):
+            d = SegmentDataset(d, H, prior.normalizer, ec.gamma, device, name)
+        if d.horizon != H or d.obs_dim != prior.obs_dim or d.act_dim != prior.act_dim:
+            raise ValueError(f"{name}: segments (H={d.horizon}, obs={d.obs_dim}, act={d.act_dim}) do not match the "
+                             f"prior (H={H}, obs={prior.obs_dim}, act={prior.act_dim})")
+        if not (torch.equal(d.normalizer.mean.cpu(), prior.norm_mean.cpu()) and torch.equal(d.normalizer.std.cpu(), prior.norm_std.cpu())):
+            raise ValueError(f"{name}: was normalized with another normalizer; build it with normalizer=prior.normalizer")
+        datasets.append(d)
+    src, trg = datasets
+    total = int(ec.steps if steps is None else steps)
+    os.makedirs(run_dir, exist_ok=True)
+    save_json(os.path.join(run_dir, "config.json"), config.to_dict())
+    torch.manual_seed(config.seed + 1)
+    es = EnergySet(ec, prior, src.content_hash, trg.content_hash, task).to(device)
+    es._sched = prior.schedule()
+    key = (lambda d: d.seg_return) if ec.return_target == "segment" else (lambda d: d.rtg)
+    all_ret = torch.cat([key(src), key(trg)])
+    es.ret.ret_mean.fill_(float(all_ret.mean()))
+    es.ret.ret_std.fill_(float(all_ret.std().clamp_min(1e-6)))
+    opt = torch.optim.Adam(es.parameters(), lr=ec.lr, weight_decay=ec.weight_decay)
+    gen = torch.Generator(device=device)
+    gen.manual_seed(config.seed + 1)
+    ckpt_path = os.path.join(run_dir, "energies_ckpt.pt")
+    ident = {"config": config.to_json(), "prior_hash": es.prior_hash, "source_hash": src.content_hash,
+             "target_hash": trg.content_hash, "total": total}
+    start = 0
+    if resume and os.path.isfile(ckpt_path):
+        st = load_training_state(ckpt_path, device)
+        if st["ident"] != ident:
+            raise ValueError(f"{ckpt_path}: checkpoint is from another config/prior/dataset/step budget; "
+                             "use a fresh run_dir or resume=False")
+        es.load_state_dict(st["model"])
+        opt.load_state_dict(st["opt"])
+        gen.set_state(st["gen"].cpu())
+        start = int(st["step"])
+    fields = ["step", "domain_loss", "return_loss", "policy_nll"]
+    log = CsvLog(os.path.join(run_dir, "energies_train.csv"), fields, resume_step=start)
+    es.train()
+    acc = torch.zeros(3, device=device)
+    n_acc = 0
+    bs = ec.batch_size
+    bar = tqdm(range(start, total), initial=start, total=total, desc="energies", disable=not progress)
+    for step in bar:
+        l_dom = es.domain.loss(src.sample_transitions(bs, gen), trg.sample_transitions(bs, gen))
+        i_s, i_t = src.sample_segment_idx(bs // 2, gen), trg.sample_segment_idx(bs - bs // 2, gen)
+        x0 = torch.cat([src.segments(i_s), trg.segments(i_t)])
+        y = torch.cat([key(src)[i_s], key(trg)[i_t]])
+        l_ret = return_loss(es, prior, x0, y, gen)
+        s, a, _ = src.sample_transitions(bs, gen)
+        l_pol = -es.policy.policy.log_prob(s, a).mean()
+        loss = l_dom + l_ret + l_pol
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        acc += torch.stack([l_dom.detach(), l_ret.detach(), l_pol.detach()])
+        n_acc += 1
+        done = step + 1
+        if done % ec.log_every == 0 or done == total:
+            v = (acc / n_acc).tolist()  # host sync only at logging time
+            log.write(step=done, domain_loss=f"{v[0]:.6f}", return_loss=f"{v[1]:.6f}", policy_nll=f"{v[2]:.6f}")
+            bar.set_postfix(dom=f"{v[0]:.3f}", ret=f"{v[1]:.3f}", pol=f"{v[2]:.3f}")
+            acc.zero_()
+            n_acc = 0
+        if done % ec.ckpt_every == 0 or done == total:
+            save_training_state(ckpt_path, {"ident": ident, "step": done, "model": es.state_dict(),
+                                            "opt": opt.state_dict(), "gen": gen.get_state()})
+    es.steps_trained = total
+    es.save(os.path.join(run_dir, "energies"))
+    return es.eval()

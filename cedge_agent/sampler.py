@@ -1,0 +1,173 @@
+"""Energy-guided reverse diffusion (the paper's Algorithm 3) with first-state inpainting.
+
+On normalized trajectories x (N, H, obs+act), for k = T..1 (each index once):
+    x0_hat = D(x_k, k)
+    s      = -(x_k - sqrt(abar_k) x0_hat) / (1 - abar_k)                  (prior score)
+    h      = -grad_x E(x_k, k),  E = l1 E1 + l2 E2 + l3 E3 (enabled terms only)
+    g      = rho_k h, rho_k = guidance_scale, clipped per sample to ||g|| <= guidance_clip * ||s||
+    mu     = (x_k + beta_k (s + g)) / sqrt(alpha_k)
+    x_{k-1} = mu + sigma_k z (DDPM posterior std; z = 0 at k = 1)
+x_T = temperature * z. When ``first_obs`` is given, x[:, 0, :obs] is set to it before the first
+step and after every update (the known entries get no guidance and are excluded from the norms).
+
+Everything that does not depend on x is prepared once in ``__init__`` (schedule scalars, level
+tensors) or once per call (masks); the loop does no host synchronisation, so it runs the same on
+CUDA. All tensors follow the device of the denoiser's parameters.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+
+import torch
+
+from cedge_agent.config import GuidanceConfig
+from cedge_agent.diffusion import CosineSchedule, TrajectoryPrior
+
+EnergyFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # (N, H, C), (1,) level -> (N,)
+DenoiseFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+@dataclass
+class SampleOutput:
+    """``trajectories``: (N, H, obs+act) normalized samples; ``energies``: name -> (N,) float32 at k = 0
+    for every available energy (enabled for guidance or not), in the energies' own units."""
+
+    trajectories: torch.Tensor
+    energies: dict[str, torch.Tensor] = field(default_factory=dict)
+
+
+class GuidedSampler:
+    """Guided sampler around a denoiser; use :meth:`from_models` for a trained prior + energies.
+
+    Args:
+        denoise: D(x (N, H, C), k (1,) float, known (N, H, 1)) -> x0 estimate (N, H, C).
+        schedule: the prior's noise schedule.
+        horizon, obs_dim, act_dim: segment layout.
+        energies: name -> (weight l_i, E_i). Terms with weight 0 are not used for guidance but are
+            still reported by ``sample(return_energies=True)``.
+        guidance: scale, clip, temperature, dtype.
+        device: where sampling runs.
+    """
+
+    def __init__(self, denoise: DenoiseFn, schedule: CosineSchedule, horizon: int, obs_dim: int, act_dim: int,
+                 energies: Mapping[str, tuple[float, EnergyFn]] | None = None,
+                 guidance: GuidanceConfig | None = None, device: str | torch.device = "cpu") -> None:
+        self.denoise = denoise
+        self.guidance = guidance or GuidanceConfig()
+        if self.guidance.dtype not in ("float32", "bfloat16"):
+            raise ValueError(f"guidance.dtype must be 'float32' or 'bfloat16', got {self.guidance.dtype!r}")
+        self.horizon, self.obs_dim, self.act_dim = int(horizon), int(obs_dim), int(act_dim)
+        self.device = torch.device(device)
+        self.energies = dict(energies or {})
+        self.active = [(w, fn) for w, fn in self.energies.values() if w != 0.0]
+        self.steps = schedule.sampling_steps()
+        if len(set(self.steps)) != len(self.steps):
+            raise AssertionError("sampling schedule repeats a step index")
+        # python scalars, computed once: no per-step tensor indexing or host synchronisation
+        sab = schedule.sqrt_abar.tolist()
+        ab = schedule.abar.tolist()
+        self._coef = {k: (sab[k], 1.0 - ab[k], schedule.betas.tolist()[k], schedule.sqrt_alphas.tolist()[k],
+                          schedule.posterior_std.tolist()[k]) for k in self.steps}
+        self._levels = {k: torch.full((1,), float(k), device=self.device) for k in [*self.steps, 0]}
+
+    @classmethod
+    def from_models(cls, prior: TrajectoryPrior, energies: "torch.nn.Module | None" = None,
+                    guidance: GuidanceConfig | None = None) -> "GuidedSampler":
+        """Sampler for a trained prior and (optionally) an EnergySet; checks they belong together."""
+        g = guidance or GuidanceConfig()
+        terms: dict[str, tuple[float, EnergyFn]] = {}
+        if energies is not None:
+            energies.check_prior(prior)
+            terms = {
+                "domain": (g.lambda_domain if g.use_domain else 0.0, energies.domain),
+                "return": (g.lambda_return if g.use_return else 0.0, energies.ret),
+                "policy": (g.lambda_policy if g.use_policy else 0.0, energies.policy),
+            }
+        return cls(prior.denoise, prior.schedule(), prior.horizon, prior.obs_dim, prior.act_dim, terms, g, prior.device)
+
+    def _autocast(self) -> torch.autocast:
+        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.guidance.dtype == "bfloat16")
+
+    def total_energy(self, x: torch.Tensor, level: torch.Tensor) -> torch.Tensor:
+        """sum_i l_i E_i(x, level) over the guidance terms, (N,) float32."""
+        e = torch.zeros(x.shape[0], device=x.device)
+        for w, fn in self.active:
+            e = e + w * fn(x, level).float()
+        return e
+
+    def guidance_grad(self, x: torch.Tensor, level: torch.Tensor) -> torch.Tensor:
+        """h = -grad_x E(x, level), (N, H, C) float32."""
+        with torch.enable_grad(), self._autocast():
+            xg = x.detach().requires_grad_(True)
+            (g,) = torch.autograd.grad(self.total_energy(xg, level).sum(), xg)
+        return -g.float()
+
+    @torch.no_grad()
+    def evaluate_energies(self, x: torch.Tensor, k: int = 0) -> dict[str, torch.Tensor]:
+        """Every available energy at level k on x (N, H, C): name -> (N,) float32."""
+        level = self._levels.get(k, torch.full((1,), float(k), device=x.device))
+        with self._autocast():
+            return {name: fn(x, level).float() for name, (_, fn) in self.energies.items()}
+
+    @torch.no_grad()
+    def sample(self, n: int | None = None, first_obs: torch.Tensor | None = None,
+               generator: torch.Generator | None = None, return_energies: bool = False,
+               temperature: float | None = None) -> SampleOutput:
+        """Draw N guided samples.
+
+        Args:
+            n: number of samples (required when ``first_obs`` is None; else must equal its rows).
+            first_obs: None (unconditioned) or (N, obs_dim) NORMALIZED first states to inpaint.
+            generator: torch.Generator on the sampler's device, for reproducibility.
+            return_energies: also evaluate every available energy on the final samples (k = 0).
+            temperature: overrides guidance.temperature for the initial noise.
+        Returns:
+            SampleOutput with trajectories (N, H, obs+act) normalized (float32).
+        """
+        od, H, C = self.obs_dim, self.horizon, self.obs_dim + self.act_dim
+        if first_obs is not None:
+            if first_obs.ndim != 2 or first_obs.shape[1] != od:
+                raise ValueError(f"first_obs must have shape (N, {od}), got {tuple(first_obs.shape)}")
+            if n is not None and n != first_obs.shape[0]:
+                raise ValueError(f"n={n} but first_obs has {first_obs.shape[0]} rows; pass one first state per sample")
+            n = int(first_obs.shape[0])
+            first_obs = first_obs.to(self.device, torch.float32)
+        elif n is None or n < 1:
+            raise ValueError("pass n >= 1 (number of samples) when first_obs is None")
+        dev, g = self.device, self.guidance
+        temp = g.temperature if temperature is None else temperature
+        x = temp * torch.randn((n, H, C), generator=generator, device=dev)
+        cond = first_obs is not None
+        known_ch = torch.zeros((n, H, 1), device=dev)
+        free = torch.ones((1, H, C), device=dev)
+        if cond:
+            known_ch[:, 0] = 1.0
+            free[:, 0, :od] = 0.0
+            x[:, 0, :od] = first_obs
+        guided = bool(self.active)
+        clip = g.guidance_clip
+        for k in self.steps:
+            sab, one_m_ab, beta, sqrt_a, sigma = self._coef[k]
+            level = self._levels[k]
+            with self._autocast():
+                x0 = self.denoise(x, level, known_ch).float()
+            score = (sab * x0 - x) / one_m_ab
+            if guided:
+                gd = g.guidance_scale * self.guidance_grad(x, level) * free
+                if clip is not None:
+                    s_norm = (score * free).flatten(1).norm(dim=1)
+                    g_norm = gd.flatten(1).norm(dim=1)
+                    factor = (clip * s_norm / g_norm.clamp_min(1e-12)).clamp(max=1.0)
+                    gd = gd * factor[:, None, None]
+                score = score + gd
+            x = (x + beta * score) / sqrt_a
+            if k > 1:
+                x = x + sigma * torch.randn((n, H, C), generator=generator, device=dev)
+            if cond:
+                x[:, 0, :od] = first_obs
+        out = SampleOutput(x)
+        if return_energies:
+            out.energies = self.evaluate_energies(x, 0)
+        return out

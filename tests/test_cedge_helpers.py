@@ -1,0 +1,49 @@
+"""Shared builders for the cedge tests (no tests here): small real and synthetic datasets."""
+
+from __future__ import annotations
+
+import gymnasium
+import numpy as np
+
+import odrl_envs  # noqa: F401  (registers the worlds)
+
+
+def rollout_dataset(env_id: str = "HalfCheetah-source", n_episodes: int = 3, ep_len: int = 40, seed: int = 0,
+                    action_scale: float = 1.0, **env_kwargs) -> dict[str, np.ndarray]:
+    """D4RL-layout dict from uniformly random actions, episodes cut by a timeout at ``ep_len``."""
+    env = gymnasium.make(env_id, **env_kwargs)
+    rng = np.random.default_rng(seed)
+    keys = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
+    out: dict[str, list] = {k: [] for k in keys}
+    for ep in range(n_episodes):
+        obs, _ = env.reset(seed=seed + ep)
+        for t in range(ep_len):
+            a = (rng.uniform(-1, 1, env.action_space.shape) * action_scale).astype(np.float32)
+            nxt, r, term, trunc, _ = env.step(a)
+            end = t == ep_len - 1
+            for k, v in zip(keys, (obs, a, r, nxt, term, (end or trunc) and not term)):
+                out[k].append(v)
+            obs = nxt
+            if term or trunc:
+                break
+    env.close()
+    return {k: np.asarray(v, dtype=bool if k in ("terminals", "timeouts") else np.float32) for k, v in out.items()}
+
+
+def toy_dynamics_dataset(shift: float, n: int = 2000, ep_len: int = 20, seed: int = 0) -> dict[str, np.ndarray]:
+    """1-D obs, 1-D action: s' = s + 0.1 a + shift + small noise; reward = -s^2."""
+    rng = np.random.default_rng(seed)
+    obs, act, nxt, rew = [], [], [], []
+    s = 0.0
+    for i in range(n):
+        if i % ep_len == 0:
+            s = rng.normal()
+        a = rng.uniform(-1, 1)
+        s2 = s + 0.1 * a + shift + 0.01 * rng.normal()
+        obs.append([s]); act.append([a]); nxt.append([s2]); rew.append(-s * s)
+        s = s2
+    timeouts = np.zeros(n, bool)
+    timeouts[ep_len - 1 :: ep_len] = True
+    f = lambda v: np.asarray(v, np.float32)  # noqa: E731
+    return {"observations": f(obs), "actions": f(act), "rewards": f(rew), "next_observations": f(nxt),
+            "terminals": np.zeros(n, bool), "timeouts": timeouts}
