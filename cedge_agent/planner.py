@@ -1,0 +1,154 @@
+"""CEDGEPlanner: receding-horizon planning with the guided sampler, behind SB3's predict().
+
+For each observation, ``n_candidates`` segments are sampled from the current (inpainted) state,
+all environments and candidates in ONE batched sampler call; the candidate with the lowest return
+energy E2(tau_0, 0) is chosen (without energies: the first candidate, i.e. a plain prior sample),
+and its first action, clipped to the action space, is executed.
+
+Randomness: the planner owns a torch.Generator seeded with ``seed``; the same seed and the same
+sequence of calls give the same actions. ``deterministic=True`` re-seeds from (seed, observation
+bytes) on every call, so identical observations give identical actions.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import zlib
+from typing import Any
+
+import numpy as np
+import torch
+from gymnasium import spaces
+
+from cedge_agent.checkpoints import load_json, save_json
+from cedge_agent.config import GuidanceConfig
+from cedge_agent.diffusion import TrajectoryPrior
+from cedge_agent.energies import EnergySet
+from cedge_agent.sampler import GuidedSampler
+
+PLANNER_JSON = "planner.json"
+
+
+class CEDGEPlanner:
+    """SB3-style agent: ``predict(obs) -> (action, state)``.
+
+    Args:
+        prior: the trained trajectory prior (defines obs/act sizes and device).
+        energies: the target's EnergySet (trained against ``prior``) or None (Diffuser-style, unguided).
+        guidance: GuidanceConfig (terms, lambdas, rho, temperature, candidates, dtype).
+        action_space: Box the first action is clipped to; default [-1, 1]^act_dim.
+        seed: seed of the planner's generator.
+    """
+
+    def __init__(self, prior: TrajectoryPrior, energies: EnergySet | None = None,
+                 guidance: GuidanceConfig | None = None, action_space: spaces.Box | None = None,
+                 seed: int = 0) -> None:
+        self.prior = prior.eval()
+        self.energies = energies.eval() if energies is not None else None
+        self.guidance = guidance or GuidanceConfig()
+        if self.guidance.n_candidates < 1:
+            raise ValueError(f"guidance.n_candidates must be >= 1, got {self.guidance.n_candidates}")
+        od, ad = prior.obs_dim, prior.act_dim
+        if action_space is None:
+            action_space = spaces.Box(-1.0, 1.0, (ad,), np.float32)
+        if not isinstance(action_space, spaces.Box) or action_space.shape != (ad,):
+            raise ValueError(f"action_space must be a Box of shape ({ad},), got {action_space}")
+        self.action_space = action_space
+        self.observation_space = spaces.Box(-np.inf, np.inf, (od,), np.float64)
+        for p in self.prior.parameters():
+            p.requires_grad_(False)
+        if self.energies is not None:
+            for p in self.energies.parameters():
+                p.requires_grad_(False)
+        self.sampler = GuidedSampler.from_models(self.prior, self.energies, self.guidance)
+        self.seed = int(seed)
+        self.device = prior.device
+        self._low = torch.as_tensor(action_space.low, dtype=torch.float32, device=self.device)
+        self._high = torch.as_tensor(action_space.high, dtype=torch.float32, device=self.device)
+        self.generator = torch.Generator(device=self.device)
+        self.generator.manual_seed(self.seed)
+
+    def set_seed(self, seed: int) -> None:
+        self.seed = int(seed)
+        self.generator.manual_seed(self.seed)
+
+    @torch.no_grad()
+    def plan(self, obs: torch.Tensor, generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Env-scale observations (B, obs_dim) -> (first actions (B, act_dim) clipped, best normalized
+        segments (B, H, obs+act))."""
+        b, c = obs.shape[0], self.guidance.n_candidates
+        first = self.prior.normalizer.normalize(obs.to(self.device, torch.float32)).repeat_interleave(c, dim=0)
+        out = self.sampler.sample(first_obs=first, generator=generator or self.generator)
+        traj = out.trajectories.view(b, c, self.prior.horizon, -1)
+        if self.energies is not None:
+            e_ret = self.sampler.evaluate_energies(out.trajectories, 0)["return"].view(b, c)
+            best = e_ret.argmin(dim=1)
+        else:
+            best = torch.zeros(b, dtype=torch.long, device=self.device)
+        chosen = traj[torch.arange(b, device=self.device), best]
+        act = chosen[:, 0, self.prior.obs_dim :]
+        return torch.maximum(torch.minimum(act, self._high), self._low), chosen
+
+    def predict(self, observation: np.ndarray | dict, state: Any = None, episode_start: np.ndarray | None = None,
+                deterministic: bool = False) -> tuple[np.ndarray, Any]:
+        """SB3 contract: (obs_dim,) -> (act_dim,), (n_envs, obs_dim) -> (n_envs, act_dim); state is passed through."""
+        if isinstance(observation, dict):
+            raise ValueError("CEDGEPlanner takes Box observations (arrays), not dict observations")
+        obs = np.asarray(observation, dtype=np.float32)
+        od = self.prior.obs_dim
+        single = obs.ndim == 1
+        if single:
+            obs = obs[None]
+        if obs.ndim != 2 or obs.shape[1] != od:
+            raise ValueError(f"observation must have shape ({od},) or (n_envs, {od}), got {np.asarray(observation).shape}; "
+                             "is this planner for another robot/task?")
+        if not np.isfinite(obs).all():
+            raise ValueError("observation holds NaN/inf values")
+        gen = None
+        if deterministic:
+            gen = torch.Generator(device=self.device)
+            gen.manual_seed((self.seed * 1_000_003 + zlib.crc32(obs.tobytes())) % (2**63))
+        act, _ = self.plan(torch.from_numpy(obs), gen)
+        act = act.cpu().numpy().astype(self.action_space.dtype, copy=False)
+        return (act[0] if single else act), state
+
+    # ------------------------------------------------------------------ persistence
+    def save(self, path: str) -> None:
+        """Directory: planner.json (guidance, action space, seed, hashes), prior/ and energies/ artifacts."""
+        os.makedirs(path, exist_ok=True)
+        prior_hash = self.prior.save(os.path.join(path, "prior"))
+        e_hash = self.energies.save(os.path.join(path, "energies")) if self.energies is not None else None
+        save_json(os.path.join(path, PLANNER_JSON), {
+            "kind": "cedge-planner", "guidance": dataclasses.asdict(self.guidance), "seed": self.seed,
+            "prior_hash": prior_hash, "energies_hash": e_hash, "obs_dim": self.prior.obs_dim,
+            "act_dim": self.prior.act_dim,
+            "action_low": self.action_space.low.tolist(), "action_high": self.action_space.high.tolist(),
+            "task": self.energies.task if self.energies is not None else "",
+        })
+
+    @classmethod
+    def load(cls, path: str, device: str | torch.device = "cpu", prior: TrajectoryPrior | str | None = None,
+             observation_space: spaces.Space | None = None, guidance: GuidanceConfig | None = None) -> "CEDGEPlanner":
+        """Load a saved planner. ``prior`` (object or directory) replaces the stored prior: the energies
+        must have been trained against it. ``observation_space`` (e.g. ``env.observation_space``) is
+        checked against the planner's observation size. ``guidance`` overrides the stored one."""
+        meta = load_json(os.path.join(path, PLANNER_JSON))
+        if meta.get("kind") != "cedge-planner":
+            raise ValueError(f"{path}: not a CEDGE planner directory (kind={meta.get('kind')!r})")
+        if observation_space is not None and tuple(observation_space.shape) != (meta["obs_dim"],):
+            raise ValueError(f"{path}: planner is for observations of size {meta['obs_dim']}, the task's observation "
+                             f"space has shape {tuple(observation_space.shape)}; load a planner trained for this task")
+        if prior is None:
+            prior = TrajectoryPrior.load(os.path.join(path, "prior"), device)
+            if prior.content_hash() != meta["prior_hash"]:
+                raise ValueError(f"{path}: stored prior hash differs from planner.json; the directory was modified")
+        elif isinstance(prior, str):
+            prior = TrajectoryPrior.load(prior, device)
+        prior = prior.to(device)
+        energies = None
+        if meta["energies_hash"] is not None:
+            energies = EnergySet.load(os.path.join(path, "energies"), prior, device)
+        g = guidance or GuidanceConfig(**meta["guidance"])
+        space = spaces.Box(np.asarray(meta["action_low"], np.float32), np.asarray(meta["action_high"], np.float32))
+        return cls(prior, energies, g, space, meta["seed"])

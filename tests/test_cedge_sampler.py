@@ -1,0 +1,157 @@
+"""Guided reverse diffusion: exact Gaussian tilting, inpainting, schedule, embeddings."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from cedge_agent.config import GuidanceConfig
+from cedge_agent.diffusion import CosineSchedule
+from cedge_agent.nets import SinusoidalPosEmb
+from cedge_agent.sampler import GuidedSampler
+
+T = 20
+M, V = 0.0, 1.0  # data: every entry ~ N(M, V) independently
+C_TILT, W_TILT = 2.0, 1.0  # energy E(x) = (x - C)^2 / (2 W): tilted data N(M', V')
+V_T = 1 / (1 / V + 1 / W_TILT)
+M_T = V_T * (M / V + C_TILT / W_TILT)
+
+
+def _gauss_denoiser(sched: CosineSchedule, m: float, v: float):
+    """Exact E[x0 | x_k] for x0 ~ N(m, v): the optimal tau_0-predicting denoiser."""
+    def denoise(x, level, known):
+        k = level.long()
+        sab, ab = sched.sqrt_abar[k], sched.abar[k]
+        return m + sab * v / (ab * v + 1 - ab) * (x - sab * m)
+    return denoise
+
+
+def _tilt_energy(sched: CosineSchedule):
+    """Noise-aware quadratic energy whose -grad turns the N(M, V) score at level k into the tilted
+    N(M', V') score at level k; at k = 0 it is (x - C)^2 / (2W) + const."""
+    def energy(x, level):
+        k = level.long()
+        sab, ab = sched.sqrt_abar[k], sched.abar[k]
+        e_t = 0.5 * (x - sab * M_T) ** 2 / (ab * V_T + 1 - ab)
+        e_p = 0.5 * (x - sab * M) ** 2 / (ab * V + 1 - ab)
+        return (e_t - e_p).flatten(1).sum(1)
+    return energy
+
+
+def _sampler(energy=True, guidance=None, horizon=2, obs_dim=1, act_dim=1):
+    sched = CosineSchedule(T)
+    g = guidance or GuidanceConfig(temperature=1.0, guidance_clip=None, guidance_scale=1.0)
+    terms = {"tilt": (1.0, _tilt_energy(sched))} if energy else {}
+    return GuidedSampler(_gauss_denoiser(sched, M, V), sched, horizon, obs_dim, act_dim, terms, g)
+
+
+def _chain_moments(sched: CosineSchedule, m_t: float, v_t: float, temp: float = 1.0) -> tuple[float, float]:
+    """Exact mean/variance of the discrete T-step chain with the exact (tilted) score, by affine
+    recursion in float64: an independent closed form of Algorithm 3 on Gaussians."""
+    mean, var = 0.0, temp**2
+    for k in range(sched.n_timesteps, 0, -1):
+        ab, sab = float(sched.abar[k]), float(sched.sqrt_abar[k])
+        beta, sa, sig = float(sched.betas[k]), float(sched.sqrt_alphas[k]), float(sched.posterior_std[k])
+        gain = sab * V / (ab * V + 1 - ab)  # x0_hat = M + gain (x - sab M)
+        p_s, q_s = (sab * gain - 1) / (1 - ab), sab * (M - gain * sab * M) / (1 - ab)
+        # guidance h = score_tilted - score_prior at level k (zero when m_t, v_t = M, V)
+        p_h = -1 / (ab * v_t + 1 - ab) + 1 / (ab * V + 1 - ab)
+        q_h = sab * m_t / (ab * v_t + 1 - ab) - sab * M / (ab * V + 1 - ab)
+        a, b = (1 + beta * (p_s + p_h)) / sa, beta * (q_s + q_h) / sa
+        mean, var = a * mean + b, a * a * var + sig * sig
+    return mean, var
+
+
+@pytest.mark.parametrize("guided", [False, True])
+def test_sampler_matches_the_exact_discrete_chain(guided):
+    # T = 20 DDPM ancestral sampling under-disperses (it ignores Var[x0 | x_k]); the sampler must
+    # reproduce exactly that chain: any error in score, sqrt(alpha), beta, sigma or sign shows here.
+    sched = CosineSchedule(T)
+    mt, vt = (M_T, V_T) if guided else (M, V)
+    mean, var = _chain_moments(sched, mt, vt)
+    x = _sampler(energy=guided).sample(10000, generator=torch.Generator().manual_seed(1)).trajectories.double()
+    assert abs(x.mean().item() - mean) < 0.02, (x.mean().item(), mean)
+    assert abs(x.var().item() - var) < 0.03 * var, (x.var().item(), var)
+
+
+def test_quadratic_energy_gives_the_tilted_gaussian_as_steps_grow():
+    # with many steps the discretisation error vanishes and the samples follow the tilted
+    # Gaussian N(M', V') = N(1, 0.5) of the data N(0, 1) times exp(-(x - 2)^2 / 2)
+    sched = CosineSchedule(400)
+    g = GuidanceConfig(temperature=1.0, guidance_clip=None, guidance_scale=1.0)
+    s = GuidedSampler(_gauss_denoiser(sched, M, V), sched, 1, 1, 1, {"tilt": (1.0, _tilt_energy(sched))}, g)
+    x = s.sample(5000, generator=torch.Generator().manual_seed(5)).trajectories
+    assert abs(x.mean().item() - M_T) < 0.03, (x.mean().item(), M_T)
+    assert abs(x.var().item() - V_T) < 0.06 * V_T, (x.var().item(), V_T)
+    # and the T = 20 chain is within a stated tolerance of it: mean 0.05, variance 25 %
+    mean20, var20 = _chain_moments(CosineSchedule(T), M_T, V_T)
+    assert abs(mean20 - M_T) < 0.05 and abs(var20 - V_T) < 0.25 * V_T, (mean20, var20)
+
+
+def test_weight_and_scale_zero_disable_guidance_and_clip_bounds_it():
+    gen = torch.Generator().manual_seed(2)
+    g0 = GuidanceConfig(temperature=1.0, guidance_clip=None, guidance_scale=0.0)
+    x = _sampler(guidance=g0).sample(8000, generator=gen).trajectories
+    assert abs(x.mean().item() - M) < 0.05
+    # a tiny relative clip keeps the samples close to the prior
+    gc = GuidanceConfig(temperature=1.0, guidance_clip=0.01, guidance_scale=1.0)
+    x = _sampler(guidance=gc).sample(8000, generator=gen).trajectories
+    assert abs(x.mean().item() - M) < 0.15
+
+
+def test_first_state_inpainting_holds_exactly_and_rest_is_sampled():
+    s = _sampler(horizon=4, obs_dim=3, act_dim=2)
+    first = torch.randn(64, 3)
+    x = s.sample(first_obs=first, generator=torch.Generator().manual_seed(3)).trajectories
+    assert torch.equal(x[:, 0, :3], first)
+    assert x[:, 1:].std() > 0.3 and x[:, 0, 3:].std() > 0.3
+
+
+def test_same_generator_seed_gives_identical_samples():
+    s = _sampler()
+    a = s.sample(16, generator=torch.Generator().manual_seed(7)).trajectories
+    b = s.sample(16, generator=torch.Generator().manual_seed(7)).trajectories
+    assert torch.equal(a, b)
+
+
+def test_temperature_scales_only_the_initial_noise():
+    # with a denoiser that returns zeros and one step, x_0 = (x_T (1 - beta/(1-abar))) / sqrt(alpha) exactly
+    sched = CosineSchedule(1)
+    s = GuidedSampler(lambda x, k, m: torch.zeros_like(x), sched, 1, 1, 1, None,
+                      GuidanceConfig(temperature=0.5, guidance_clip=None))
+    z = torch.randn((5, 1, 2), generator=torch.Generator().manual_seed(4))
+    x = s.sample(5, generator=torch.Generator().manual_seed(4)).trajectories
+    beta, ab, sa = sched.betas[1], sched.abar[1], sched.sqrt_alphas[1]
+    torch.testing.assert_close(x, 0.5 * z * (1 - beta / (1 - ab)) / sa)
+
+
+def test_schedule_step_indices_are_distinct_and_cover_every_level():
+    sched = CosineSchedule(T)
+    steps = sched.sampling_steps()
+    assert steps == list(range(T, 0, -1))
+    assert len(set(steps)) == len(steps) == T
+    assert sched.abar[0] == 1 and sched.posterior_std[1] == 0  # no noise on the last update
+    assert torch.all(sched.abar[1:] < sched.abar[:-1])
+    assert sched.abar[T] < 1e-3
+    # DDPM posterior variance
+    k = 5
+    expect = sched.betas[k] * (1 - sched.abar[k - 1]) / (1 - sched.abar[k])
+    assert math.isclose(sched.posterior_var[k].item(), expect.item(), rel_tol=1e-5)
+
+
+def test_timestep_embedding_uses_every_frequency_for_integer_levels():
+    emb = SinusoidalPosEmb(32, scale=1000.0 / T)
+    e = emb(torch.arange(T + 1))  # integer input is cast to float
+    assert e.dtype == torch.float32
+    sin_part = e[:, :16]
+    varying = (sin_part.std(0) > 1e-3).sum().item()
+    assert varying >= 12, f"only {varying} of 16 frequencies vary over the schedule"
+
+
+def test_bad_first_obs_shape_is_a_clear_error():
+    with pytest.raises(ValueError, match="first_obs must have shape"):
+        _sampler().sample(first_obs=torch.zeros(4, 3))
+    with pytest.raises(ValueError, match="pass n"):
+        _sampler().sample()
