@@ -1,0 +1,491 @@
+"""The whole pipeline of one run: datasets -> prior -> energies -> planner, or synthetic data -> IQL.
+
+Methods and the stages they run, in order:
+
+    cedge-planner  data, prior (source), energies, planner, evaluate
+    cedge-policy   data, prior (source), energies, reward, synthetic, iql, evaluate
+    diffuser       data, prior (source + target), energies, planner (no guidance), evaluate
+    iql            data, iql (on --data: source, target or source+target), evaluate
+
+The prior is the expensive part and depends only on the robot, its training data and its config,
+so it lives in a shared cache (`runs/priors/` by default) under a key made of those, and every
+target of the same robot reuses it: the run record says `"reused": true` for that stage.
+Each stage is recorded in the run directory's `run.json` when complete and skipped on rerun; an
+interrupted stage resumes from its own checkpoints.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import typing
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from cedge_agent.config import CEDGEConfig, GuidanceConfig, make_config, prior_config_from_dict
+from cedge_agent.iql import IQLConfig
+from cedge_agent.rewards import RewardConfig
+from cedge_agent.runs import Run, sha256_json
+from cedge_agent.synthetic import SyntheticConfig
+
+METHODS = ("cedge-planner", "cedge-policy", "diffuser", "iql")
+GUIDANCE_CHOICES = ("all", "none", "domain", "return", "policy")
+DATA_CHOICES = ("source", "target", "source+target")
+PRESETS = ("paper", "cpu", "quickstart", "smoke")
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Which datasets a run trains on (built on demand by the data store)."""
+
+    source_transitions: int = 1_000_000
+    target_transitions: int = 5_000
+    target_finetune_steps: int = 15_000
+    seed: int = 0  # the datasets are the benchmark's: one fixed seed, whatever the run's seed
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Evaluation in the target world at the end of a run."""
+
+    episodes: int = 10
+    n_envs: int = 5
+    planner_episodes: int = 10  # planners are slow on a CPU: their own episode count
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """Every setting of a run, in one place; `run.json` records it resolved."""
+
+    data: DataConfig = field(default_factory=DataConfig)
+    cedge: CEDGEConfig = field(default_factory=CEDGEConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)
+    iql: IQLConfig = field(default_factory=IQLConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+# ------------------------------------------------------------------------------------------------
+# presets and overrides
+
+
+def preset_config(preset: str, task: str, seed: int = 0) -> PipelineConfig:
+    """The resolved config of a preset for a task's robot.
+
+    paper: the paper's hyperparameters (meant for a GPU).
+    cpu: about an hour per target on 2 CPU cores.
+    quickstart: the README's main job; two methods on one target in <= 15 minutes on 2 cores.
+    smoke: seconds per stage; for tests and wiring checks.
+    """
+    if preset not in PRESETS:
+        raise ValueError(f"preset {preset!r} unknown; expected one of {', '.join(PRESETS)}")
+    cedge_preset = {"paper": "paper", "cpu": "cpu", "quickstart": "cpu", "smoke": "smoke"}[preset]
+    cedge = make_config(cedge_preset, robot=task, seed=seed)
+    if preset == "paper":
+        return PipelineConfig(
+            cedge=cedge,
+            reward=RewardConfig(seed=seed),
+            synthetic=SyntheticConfig(seed=seed),
+            iql=dataclasses.replace(IQLConfig(), seed=seed),
+        )
+    if preset == "cpu":
+        return PipelineConfig(
+            data=DataConfig(source_transitions=200_000),
+            cedge=cedge,
+            reward=RewardConfig(steps=5_000, log_every=500, checkpoint_every=2_500, seed=seed),
+            synthetic=SyntheticConfig(budget_transitions=200_000, seed=seed),
+            iql=dataclasses.replace(IQLConfig(), max_steps=30_000, seed=seed, **_iql_intervals(30_000)),
+            eval=EvalConfig(episodes=10, n_envs=5, planner_episodes=5),
+        )
+    if preset == "quickstart":
+        cedge = dataclasses.replace(
+            cedge,
+            prior=dataclasses.replace(cedge.prior, steps=1_500, log_every=50, ckpt_every=500),
+            energy=dataclasses.replace(cedge.energy, steps=1_500, log_every=50, ckpt_every=500),
+            guidance=dataclasses.replace(cedge.guidance, n_candidates=16),
+        )
+        return PipelineConfig(
+            data=DataConfig(source_transitions=100_000, target_transitions=5_000, target_finetune_steps=0),
+            cedge=cedge,
+            reward=RewardConfig(steps=2_000, log_every=500, checkpoint_every=1_000, seed=seed),
+            synthetic=SyntheticConfig(budget_transitions=30_000, batch_segments=1024, unguided_segments=512,
+                                      quality_transitions=500, seed=seed),
+            iql=dataclasses.replace(IQLConfig(), max_steps=5_000, seed=seed, **_iql_intervals(5_000)),
+            eval=EvalConfig(episodes=2, n_envs=2, planner_episodes=2),
+        )
+    # smoke
+    return PipelineConfig(
+        data=DataConfig(source_transitions=3_000, target_transitions=1_000, target_finetune_steps=0),
+        cedge=cedge,
+        reward=RewardConfig(steps=50, log_every=25, checkpoint_every=25, hidden_dim=32, seed=seed),
+        synthetic=SyntheticConfig(budget_transitions=600, batch_segments=64, unguided_segments=32,
+                                  quality_transitions=50, seed=seed),
+        iql=dataclasses.replace(IQLConfig(), max_steps=60, hidden_dim=32, seed=seed, **_iql_intervals(60)),
+        eval=EvalConfig(episodes=1, n_envs=1, planner_episodes=1),
+    )
+
+
+def _iql_intervals(max_steps: int) -> dict:
+    """Log and checkpoint intervals that fit a step budget; the pipeline evaluates at the end itself."""
+    return {"log_every": max(1, max_steps // 20), "checkpoint_every": max(1, max_steps // 4), "eval_every": 0}
+
+
+def _coerce(value: str, annotation: Any, current: Any) -> Any:
+    """Parse a command-line value for a config field of the given type."""
+    if isinstance(current, bool):
+        if value.lower() in ("1", "true", "yes"):
+            return True
+        if value.lower() in ("0", "false", "no"):
+            return False
+        raise ValueError(f"expected true/false, got {value!r}")
+    if value.lower() in ("none", "null") and (current is None or type(None) in typing.get_args(annotation)):
+        return None
+    if isinstance(current, tuple):
+        parsed = json.loads(value) if value.startswith("[") else [v for v in value.split(",") if v]
+        kind = type(current[0]) if current else float
+        return tuple(kind(v) for v in parsed)
+    if isinstance(current, int):
+        return int(float(value)) if float(value).is_integer() else int(value)
+    if isinstance(current, float):
+        return float(value)
+    if current is None:
+        try:
+            return json.loads(value)
+        except json.JSONDecodeError:
+            return value
+    return type(current)(value)
+
+
+def apply_overrides(config: Any, overrides: list[str]) -> Any:
+    """Apply `section.field=value` strings (nested with dots), e.g. `cedge.prior.steps=2000`."""
+    for item in overrides:
+        if "=" not in item:
+            raise ValueError(f"override {item!r} is not of the form section.field=value (e.g. cedge.prior.steps=2000)")
+        path, value = item.split("=", 1)
+        config = _replace_path(config, path.strip().split("."), value.strip(), path)
+    return config
+
+
+def _replace_path(obj: Any, parts: list[str], value: str, full: str) -> Any:
+    names = {f.name: f for f in dataclasses.fields(obj)}
+    head = parts[0]
+    if head not in names:
+        raise ValueError(f"override {full!r}: {type(obj).__name__} has no field {head!r}; fields: {', '.join(names)}")
+    current = getattr(obj, head)
+    if len(parts) == 1:
+        if dataclasses.is_dataclass(current):
+            raise ValueError(f"override {full!r} names a section; name one of its fields ({full}.<field>=...)")
+        try:
+            new = _coerce(value, names[head].type, current)
+        except (ValueError, TypeError) as exc:
+            raise ValueError(f"override {full!r}: cannot use {value!r} for {head} (now {current!r}): {exc}") from None
+        return dataclasses.replace(obj, **{head: new})
+    if not dataclasses.is_dataclass(current):
+        raise ValueError(f"override {full!r}: {head} is a value, not a section")
+    return dataclasses.replace(obj, **{head: _replace_path(current, parts[1:], value, full)})
+
+
+# ------------------------------------------------------------------------------------------------
+# the run
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """What the user asked for on the command line."""
+
+    task: str
+    method: str
+    data: str = "source+target"
+    guidance: str = "all"
+    preset: str = "cpu"
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise ValueError(f"method {self.method!r} unknown; expected one of {', '.join(METHODS)}")
+        if self.guidance not in GUIDANCE_CHOICES:
+            raise ValueError(f"guidance {self.guidance!r} unknown; expected one of {', '.join(GUIDANCE_CHOICES)}")
+        if self.data not in DATA_CHOICES:
+            raise ValueError(f"data {self.data!r} unknown; expected one of {', '.join(DATA_CHOICES)}")
+        if self.preset not in PRESETS:
+            raise ValueError(f"preset {self.preset!r} unknown; expected one of {', '.join(PRESETS)}")
+
+    @property
+    def label(self) -> str:
+        """The method's name in reports: the paper's method names and ablations."""
+        if self.method == "iql":
+            return f"iql[{self.data}]"
+        if self.method == "diffuser":
+            return "diffuser"
+        return self.method if self.guidance == "all" else f"{self.method}[{self.guidance}]"
+
+    def default_run_dir(self, root: str = "runs") -> str:
+        name = self.label.replace("[", "-").replace("]", "").replace("+", "_")
+        return os.path.join(root, self.task, f"{name}-{self.preset}-seed{self.seed}")
+
+
+def resolve_config(spec: RunSpec, overrides: list[str] | None = None) -> PipelineConfig:
+    """Preset, then the method's guidance choice, then the user's overrides."""
+    config = preset_config(spec.preset, spec.task, spec.seed)
+    guidance_name = "none" if spec.method == "diffuser" else spec.guidance
+    g = config.cedge.guidance
+    ablation = GuidanceConfig.ablation(guidance_name)
+    g = dataclasses.replace(g, use_domain=ablation.use_domain, use_return=ablation.use_return, use_policy=ablation.use_policy)
+    config = dataclasses.replace(config, cedge=dataclasses.replace(config.cedge, guidance=g))
+    return apply_overrides(config, overrides or [])
+
+
+def check_device(device: str) -> str:
+    """`cpu`, `cuda` or `cuda:N`, checked against what this machine has."""
+    if device == "cpu":
+        return device
+    if device.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise ValueError(f"--device {device}: CUDA is not available on this machine (torch {torch.__version__}); use --device cpu")
+        idx = int(device.split(":")[1]) if ":" in device else 0
+        if idx >= torch.cuda.device_count():
+            raise ValueError(f"--device {device}: only {torch.cuda.device_count()} CUDA device(s) here")
+        return device
+    raise ValueError(f"--device {device!r} unknown; use cpu or cuda[:N]")
+
+
+def seed_everything(seed: int) -> None:
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def _load_datasets(spec: RunSpec, config: PipelineConfig) -> tuple[Any, Any]:
+    from odrl_envs import datasets
+
+    dc = config.data
+    source = datasets.load(spec.task, kind="source", n_transitions=dc.source_transitions, seed=dc.seed)
+    target = datasets.load(
+        spec.task, kind="target", n_transitions=dc.target_transitions, seed=dc.seed, finetune_steps=dc.target_finetune_steps
+    )
+    return source, target
+
+
+def _merge(a, b) -> dict[str, np.ndarray]:
+    return {k: np.concatenate([np.asarray(a[k]), np.asarray(b[k])]) for k in ("observations", "actions", "rewards",
+                                                                           "next_observations", "terminals", "timeouts")}
+
+
+def prior_key(config: PipelineConfig, robot: str, data_hashes: list[str]) -> str:
+    """What a prior is a function of: its config, the robot, the content of its training data, the seed."""
+    return sha256_json(
+        {"prior": dataclasses.asdict(config.cedge.prior), "robot": robot, "data": data_hashes, "seed": config.cedge.seed}
+    )[:16]
+
+
+class Pipeline:
+    """Runs the stages of one method on one task into one run directory."""
+
+    def __init__(self, spec: RunSpec, config: PipelineConfig, run_dir: str, prior_cache: str, device: str = "cpu",
+                 progress: bool = True):
+        from odrl_envs.tasks import resolve_task_id
+
+        self.spec = dataclasses.replace(spec, task=resolve_task_id(spec.task))
+        if self.spec.task.endswith("-source"):
+            raise ValueError(f"--task {spec.task}: a run needs a target world (e.g. HalfCheetah-gravity-0.5), not a source world")
+        self.config = config
+        self.device = check_device(device)
+        self.prior_cache = os.path.abspath(prior_cache)
+        self.progress = progress
+        self.robot = self.spec.task.split("-")[0]
+        spec_record = {**dataclasses.asdict(self.spec)}
+        self.run = Run(run_dir, spec_record, self.spec.label, config.to_dict())
+        self._source = self._target = None
+        self._prior = self._energies = None
+
+    # -- helpers shared by stages
+    def datasets(self):
+        if self._source is None:
+            self._source, self._target = _load_datasets(self.spec, self.config)
+        return self._source, self._target
+
+    def path(self, *parts: str) -> str:
+        return os.path.join(self.run.dir, *parts)
+
+    def prior(self):
+        from cedge_agent.diffusion import TrajectoryPrior
+
+        if self._prior is None:
+            self._prior = TrajectoryPrior.load(self.run.outputs("prior")["dir"], self.device)
+        return self._prior
+
+    def energies(self):
+        from cedge_agent.energies import EnergySet
+
+        if self._energies is None:
+            self._energies = EnergySet.load(self.run.outputs("energies")["dir"], self.prior(), self.device)
+        return self._energies
+
+    # -- stages
+    def stage_data(self) -> tuple[dict, bool]:
+        source, target = self.datasets()
+        out = {}
+        for name, ds in (("source", source), ("target", target)):
+            md = ds.metadata
+            out[name] = {
+                "n_transitions": int(ds["observations"].shape[0]),
+                "content_sha256": md.get("content_sha256"),
+                "return_mean": md.get("return_mean"),
+                "normalized_score": md.get("normalized_score"),
+            }
+        return out, False
+
+    def stage_prior(self) -> tuple[dict, bool]:
+        from cedge_agent.diffusion import TrajectoryPrior, train_prior
+
+        source, target = self.datasets()
+        with_target = self.spec.method == "diffuser"
+        data = _merge(source, target) if with_target else source
+        hashes = [source.metadata["content_sha256"]] + ([target.metadata["content_sha256"]] if with_target else [])
+        key = prior_key(self.config, self.robot, hashes)
+        cache_dir = os.path.join(self.prior_cache, f"{self.robot}-{'source_target' if with_target else 'source'}-{key}")
+        artifact = os.path.join(cache_dir, "prior")
+        reused = os.path.exists(os.path.join(artifact, "prior.json"))  # written last, atomically
+        if reused:
+            prior = TrajectoryPrior.load(artifact, self.device)
+            print(f"[prior] reusing {cache_dir} (same robot, data and config)")
+        else:
+            prior = train_prior(data, self.config.cedge, cache_dir, device=self.device, progress=self.progress)
+        self._prior = prior
+        return {"dir": artifact, "cache_key": key, "content_hash": prior.content_hash(), "data": hashes}, reused
+
+    def stage_energies(self) -> tuple[dict, bool]:
+        from cedge_agent.energies import train_energies
+
+        source, target = self.datasets()
+        es = train_energies(source, target, self.prior(), self.config.cedge, self.path("energies"), device=self.device,
+                            progress=self.progress, task=self.spec.task)
+        self._energies = es
+        return {"dir": self.path("energies", "energies"), "content_hash": es.content_hash()}, False
+
+    def stage_planner(self) -> tuple[dict, bool]:
+        from cedge_agent.planner import CEDGEPlanner
+        from odrl_envs import make
+
+        env = make(self.spec.task)
+        planner = CEDGEPlanner(self.prior(), self.energies(), self.config.cedge.guidance, env.action_space,
+                               seed=self.spec.seed)
+        env.close()
+        planner.save(self.path("planner"))
+        return {"agent": self.path("planner"), "kind": "planner"}, False
+
+    def stage_reward(self) -> tuple[dict, bool]:
+        from cedge_agent.rewards import train_reward_model
+
+        source, target = self.datasets()
+        model = train_reward_model([source, target], self.config.reward, self.path("reward"), device=self.device,
+                                   progress=self.progress)
+        return {"dir": self.path("reward"), "holdout_r2": float(model.metrics.get("holdout_r2", float("nan")))}, False
+
+    def stage_synthetic(self) -> tuple[dict, bool]:
+        from cedge_agent.rewards import RewardModel
+        from cedge_agent.synthetic import generate_synthetic, sampler_fns
+
+        source, _ = self.datasets()
+        reward_model = RewardModel.load(os.path.join(self.path("reward"), "reward_model.pt"), device=self.device)
+        fns = sampler_fns(self.prior(), self.energies(), self.config.cedge.guidance)
+        out_path = self.path("synthetic", "synthetic.hdf5")
+        os.makedirs(os.path.dirname(out_path), exist_ok=True)
+        _, metadata = generate_synthetic(
+            self.spec.task, fns.sample, fns.energy, reward_model.predict, self.config.synthetic, out_path=out_path,
+            unguided_sample_fn=fns.unguided_sample, source_data=source,
+            provenance={"prior_hash": self.prior().content_hash(), "energies_hash": self.energies().content_hash()},
+            progress=self.progress,
+        )
+        self.run.record["synthetic_quality"] = metadata.get("quality")
+        return {"path": out_path, "n_transitions": int(metadata.get("n_transitions", 0)),
+                "quality": metadata.get("quality")}, False
+
+    def stage_iql(self) -> tuple[dict, bool]:
+        from cedge_agent.iql import train_iql
+        from odrl_envs import datasets, make
+
+        source, target = self.datasets()
+        if self.spec.method == "cedge-policy":
+            synthetic = datasets.read_dataset(self.run.outputs("synthetic")["path"], task=self.spec.task)
+            train_sets, names = [synthetic, target], ["synthetic", "target"]
+        else:
+            choice = {"source": ([source], ["source"]), "target": ([target], ["target"]),
+                      "source+target": ([source, target], ["source", "target"])}
+            train_sets, names = choice[self.spec.data]
+        env = make(self.spec.task)
+        low, high = env.action_space.low, env.action_space.high
+        env.close()
+        eval_env = self.spec.task if self.config.iql.eval_every > 0 else None  # periodic evaluation, if asked for
+        train_iql(train_sets, self.path("iql"), self.config.iql, action_low=low, action_high=high, eval_env=eval_env,
+                  task=self.spec.task, device=self.device, progress=self.progress, dataset_names=names)
+        return {"agent": self.path("iql", "policy.zip"), "kind": "sb3"}, False
+
+    def stage_evaluate(self) -> tuple[dict, bool]:
+        from odrl_envs.evaluation import evaluate
+
+        agent_stage = "planner" if self.spec.method in ("cedge-planner", "diffuser") else "iql"
+        out = self.run.outputs(agent_stage)
+        agent = load_agent(out["agent"], device=self.device)
+        ec = self.config.eval
+        episodes = ec.planner_episodes if out["kind"] == "planner" else ec.episodes
+        result = evaluate(agent, self.spec.task, episodes=episodes, seeds=[self.spec.seed], n_envs=ec.n_envs)
+        result.extra = {"label": self.spec.label, "agent": out["agent"]}
+        json_path, csv_path = result.save(self.path("eval"))
+        return {"results": json_path, "csv": csv_path, "mean_score": result.mean_score,
+                "mean_return": float(np.mean(result.returns))}, False
+
+    def stages(self) -> list[str]:
+        return {
+            "cedge-planner": ["data", "prior", "energies", "planner", "evaluate"],
+            "diffuser": ["data", "prior", "energies", "planner", "evaluate"],
+            "cedge-policy": ["data", "prior", "energies", "reward", "synthetic", "iql", "evaluate"],
+            "iql": ["data", "iql", "evaluate"],
+        }[self.spec.method]
+
+    def execute(self, evaluate: bool = True) -> dict:
+        """Run every stage that is not yet done; returns the run record."""
+        seed_everything(self.spec.seed)
+        for name in self.stages():
+            if name == "evaluate" and not evaluate:
+                continue
+            self.run.stage(name, getattr(self, f"stage_{name}"))
+        return self.run.record
+
+
+def load_agent(path: str, device: str = "cpu"):
+    """A CEDGE planner directory or any SB3 model zip, ready for `predict()`."""
+    if os.path.isdir(path):
+        from cedge_agent.planner import PLANNER_JSON, CEDGEPlanner
+
+        if not os.path.exists(os.path.join(path, PLANNER_JSON)):
+            raise ValueError(f"{path} is a directory but not a CEDGE planner (no {PLANNER_JSON}); pass a planner or a model zip")
+        return CEDGEPlanner.load(path, device=device)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"no model at {path}; pass a CEDGE planner directory or an SB3 model zip")
+    return load_sb3_zip(path, device)
+
+
+def load_sb3_zip(path: str, device: str = "cpu"):
+    """Open an SB3 model zip with the algorithm class named in it (SAC, TD3, DDPG, PPO, A2C)."""
+    import zipfile
+
+    import stable_baselines3 as sb3
+
+    try:
+        with zipfile.ZipFile(path) as zf:
+            data = json.loads(zf.read("data"))
+    except (zipfile.BadZipFile, KeyError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{path} is not a Stable-Baselines3 model zip ({exc})") from None
+    module = str(data.get("policy_class", {}).get("__module__", ""))
+    for name in ("sac", "td3", "ddpg", "ppo", "a2c"):
+        if f"stable_baselines3.{name}." in module:
+            return getattr(sb3, name.upper()).load(path, device=device)
+    raise ValueError(f"{path}: cannot tell which SB3 algorithm saved it (policy module {module!r}); load it yourself "
+                     "and pass it to odrl_envs.evaluation.evaluate")

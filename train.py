@@ -1,0 +1,106 @@
+#!/usr/bin/env python
+"""Train one method on one target world, stage by stage, resumably.
+
+    python train.py --task HalfCheetah-gravity-0.5 --method cedge-policy --preset cpu
+    python train.py --quickstart          # the README's main job
+
+Stages run in order (datasets -> prior -> energies -> planner, or -> reward -> synthetic -> IQL),
+each recorded in RUN_DIR/run.json and skipped on rerun; a killed run resumes where it stopped.
+Any config field can be overridden: --set cedge.prior.steps=2000 iql.max_steps=10000
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from cedge_agent.pipeline import DATA_CHOICES, GUIDANCE_CHOICES, METHODS, PRESETS
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--task", default=None, help="target world id, e.g. HalfCheetah-gravity-0.5 (ODRL spellings work)")
+    p.add_argument("--method", default=None, choices=METHODS)
+    p.add_argument("--data", default="source+target", choices=DATA_CHOICES, help="datasets for --method iql")
+    p.add_argument("--guidance", default="all", choices=GUIDANCE_CHOICES, help="energy terms (the paper's ablations)")
+    p.add_argument("--preset", default="cpu", choices=PRESETS)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
+    p.add_argument("--run-dir", default=None, help="default runs/TASK/METHOD-PRESET-seedN")
+    p.add_argument("--prior-cache", default=os.path.join("runs", "priors"), help="shared per-robot priors")
+    p.add_argument("--set", nargs="*", default=[], metavar="SECTION.FIELD=VALUE", help="config overrides")
+    p.add_argument("--no-eval", action="store_true", help="stop after training (evaluate later with evaluate.py)")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: all cores)")
+    p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
+    p.add_argument("--quickstart", action="store_true",
+                   help="the main job: HalfCheetah-gravity-0.5, CEDGE-Planner and CEDGE-Policy, quickstart preset")
+    return p
+
+
+def run_one(args, method: str) -> dict:
+    from cedge_agent.pipeline import Pipeline, RunSpec, resolve_config
+
+    spec = RunSpec(task=args.task, method=method, data=args.data, guidance=args.guidance, preset=args.preset,
+                   seed=args.seed)
+    from odrl_envs.tasks import resolve_task_id
+
+    spec = RunSpec(**{**spec.__dict__, "task": resolve_task_id(spec.task)})
+    config = resolve_config(spec, args.set)
+    if args.print_config:
+        print(json.dumps(config.to_dict(), indent=1))
+        return {}
+    run_dir = args.run_dir if (args.run_dir and not args.quickstart) else spec.default_run_dir(
+        args.run_dir or "runs")
+    pipeline = Pipeline(spec, config, run_dir, args.prior_cache, device=args.device)
+    print(f"== {spec.label} on {spec.task} (preset {spec.preset}, seed {spec.seed}) -> {pipeline.run.dir}")
+    record = pipeline.execute(evaluate=not args.no_eval)
+    return record
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    if args.quickstart:
+        args.task = args.task or "HalfCheetah-gravity-0.5"
+        args.preset = "quickstart" if args.preset == "cpu" else args.preset
+        methods = ["cedge-planner", "cedge-policy"]
+    else:
+        if not args.task or not args.method:
+            print("train.py: --task and --method are required (or use --quickstart)", file=sys.stderr)
+            return 2
+        methods = [args.method]
+    started = time.time()
+    records = []
+    try:
+        for method in methods:
+            records.append(run_one(args, method))
+    except (ValueError, KeyError, FileNotFoundError) as exc:
+        msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
+        print(f"train.py: error: {msg}", file=sys.stderr)
+        return 2
+    if args.print_config:
+        return 0
+    print()
+    print(f"finished in {time.time() - started:.0f} s")
+    for rec in records:
+        stages = rec["stages"]
+        ev = stages.get("evaluate", {}).get("outputs")
+        score = f"normalized score {ev['mean_score']:.1f} (return {ev['mean_return']:.1f})" if ev else "not evaluated"
+        walls = ", ".join(f"{k} {'reused' if v.get('reused') else format(v.get('wall_time_s', 0), '.0f') + ' s'}"
+                          for k, v in stages.items())
+        print(f"  {rec['label']:<16} {rec['spec']['task']}: {score}")
+        print(f"  {'':<16} stages: {walls}")
+        if ev:
+            print(f"  {'':<16} results: {ev['results']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
