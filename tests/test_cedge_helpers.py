@@ -47,3 +47,15 @@ def toy_dynamics_dataset(shift: float, n: int = 2000, ep_len: int = 20, seed: in
     f = lambda v: np.asarray(v, np.float32)  # noqa: E731
     return {"observations": f(obs), "actions": f(act), "rewards": f(rew), "next_observations": f(nxt),
             "terminals": np.zeros(n, bool), "timeouts": timeouts}
+
+
+def one_thread():
+    """Generator body for an autouse fixture: on this shared, loaded 2-core machine two intra-op
+    threads contend with the background jobs (5-50x slower small ops); run single-threaded and
+    restore the setting afterwards."""
+    import torch
+
+    prev = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(prev)

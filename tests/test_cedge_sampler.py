@@ -11,12 +11,15 @@ from cedge_agent.config import GuidanceConfig
 from cedge_agent.diffusion import CosineSchedule
 from cedge_agent.nets import SinusoidalPosEmb
 from cedge_agent.sampler import GuidedSampler
+from test_cedge_helpers import one_thread
 
 T = 20
 M, V = 0.0, 1.0  # data: every entry ~ N(M, V) independently
 C_TILT, W_TILT = 2.0, 1.0  # energy E(x) = (x - C)^2 / (2 W): tilted data N(M', V')
 V_T = 1 / (1 / V + 1 / W_TILT)
 M_T = V_T * (M / V + C_TILT / W_TILT)
+
+_threads = pytest.fixture(scope="module", autouse=True)(one_thread)
 
 
 def _gauss_denoiser(sched: CosineSchedule, m: float, v: float):

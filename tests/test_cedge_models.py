@@ -1,0 +1,138 @@
+"""Smoke training, provenance checks, domain-energy direction, network exactness, bf16 agreement."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from cedge_agent.config import GuidanceConfig, make_config
+from cedge_agent.data import GaussianNormalizer, SegmentDataset
+from cedge_agent.diffusion import TrajectoryPrior, prior_loss, train_prior
+from cedge_agent.energies import DomainEnergy, EnergySet, train_energies
+from cedge_agent.nets import TemporalConv, TemporalDown, TemporalUp, TemporalUnet
+from cedge_agent.sampler import GuidedSampler
+from test_cedge_helpers import one_thread
+from test_cedge_helpers import rollout_dataset, toy_dynamics_dataset
+
+_threads = pytest.fixture(scope="module", autouse=True)(one_thread)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    d = tmp_path_factory.mktemp("cedge")
+    src = rollout_dataset(n_episodes=3, ep_len=40, seed=0)
+    trg = rollout_dataset(n_episodes=2, ep_len=40, seed=10)
+    cfg = make_config("smoke", "HalfCheetah")
+    prior = train_prior(src, cfg, str(d / "run"), progress=False)
+    es = train_energies(src, trg, prior, cfg, str(d / "run"), progress=False)
+    return {"dir": d, "src": src, "trg": trg, "cfg": cfg, "prior": prior, "energies": es}
+
+
+def test_smoke_training_reduces_the_prior_loss(trained):
+    cfg, prior = trained["cfg"], trained["prior"]
+    seg = SegmentDataset(trained["src"], cfg.prior.horizon, prior.normalizer)
+    x0 = seg.segments(torch.arange(len(seg)))
+    torch.manual_seed(cfg.seed)
+    fresh = TrajectoryPrior(cfg.prior, prior.obs_dim, prior.act_dim, prior.normalizer)
+    with torch.no_grad():
+        before = prior_loss(fresh, x0, torch.Generator().manual_seed(0)).item()
+        after = prior_loss(prior, x0, torch.Generator().manual_seed(0)).item()
+    assert after < 0.9 * before, (before, after)
+
+
+def test_smoke_training_reduces_the_energy_losses(trained):
+    import csv
+    rows = list(csv.DictReader(open(trained["dir"] / "run" / "energies_train.csv")))
+    first, last = rows[0], rows[-1]
+    assert float(last["policy_nll"]) < float(first["policy_nll"])
+    assert float(last["domain_loss"]) < float(first["domain_loss"])
+    assert int(last["step"]) == trained["cfg"].energy.steps
+
+
+def test_artifacts_round_trip_and_resume_is_a_no_op(trained):
+    d, prior = trained["dir"], trained["prior"]
+    loaded = TrajectoryPrior.load(str(d / "run" / "prior"))
+    assert loaded.content_hash() == prior.content_hash()
+    # a second call finds the final checkpoint and returns the same weights without training
+    again = train_prior(trained["src"], trained["cfg"], str(d / "run"), progress=False)
+    assert again.content_hash() == prior.content_hash()
+    with pytest.raises(ValueError, match="another config"):
+        train_prior(trained["src"], dataclasses.replace(trained["cfg"], seed=9), str(d / "run"), progress=False)
+
+
+def test_energies_refuse_a_different_prior(trained, tmp_path):
+    cfg = trained["cfg"]
+    other = TrajectoryPrior(cfg.prior, 17, 6, trained["prior"].normalizer)  # other weights
+    with pytest.raises(ValueError, match="trained against prior"):
+        EnergySet.load(str(trained["dir"] / "run" / "energies"), other)
+    with pytest.raises(ValueError, match="trained against prior"):
+        GuidedSampler.from_models(other, trained["energies"])
+    ok = EnergySet.load(str(trained["dir"] / "run" / "energies"), trained["prior"])
+    assert ok.content_hash() == trained["energies"].content_hash()
+
+
+def test_domain_energy_gradient_points_toward_target_dynamics():
+    # source: s' = s + 0.1 a; target: s' = s + 0.1 a + 0.3. Between the two, -dE1/ds' must point
+    # toward the target's successor (positive), and E1 must be lower for target-like transitions.
+    torch.manual_seed(0)
+    src, trg = toy_dynamics_dataset(0.0, seed=0), toy_dynamics_dataset(0.3, seed=1)
+    norm = GaussianNormalizer.fit(src["observations"])
+    ds_s, ds_t = SegmentDataset(src, 2, norm), SegmentDataset(trg, 2, norm)
+    dom = DomainEnergy(1, 1, hidden=64)
+    opt = torch.optim.Adam(dom.parameters(), lr=3e-3)
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(400):
+        loss = dom.loss(ds_s.sample_transitions(128, gen), ds_t.sample_transitions(128, gen))
+        opt.zero_grad(); loss.backward(); opt.step()
+    s = torch.linspace(-1, 1, 9)
+    a = torch.zeros(9)
+    s2_mid = s + 0.15
+    x = torch.stack([norm.normalize(s[:, None])[:, 0], a, norm.normalize(s2_mid[:, None])[:, 0], torch.zeros(9)], 1)
+    x = x.view(9, 2, 2).requires_grad_(True)
+    (g,) = torch.autograd.grad(dom(x).sum(), x)
+    assert (-g[:, 1, 0] > 0).all(), (-g[:, 1, 0])
+    xs = x.detach().clone(); xs[:, 1, 0] = norm.normalize(s[:, None])[:, 0]
+    xt = x.detach().clone(); xt[:, 1, 0] = norm.normalize((s + 0.3)[:, None])[:, 0]
+    assert (dom(xt) < dom(xs)).all()
+
+
+@pytest.mark.parametrize("length", [1, 2, 3, 4, 8])
+def test_matmul_convolutions_equal_torch_convolutions(length):
+    torch.manual_seed(length)
+    x = torch.randn(3, length, 6)
+    c, d, u = TemporalConv(6, 7, 5), TemporalDown(6), TemporalUp(6)
+    xt = x.transpose(1, 2)
+    torch.testing.assert_close(c(x), F.conv1d(xt, c.weight, c.bias, padding=2).transpose(1, 2))
+    torch.testing.assert_close(d(x), F.conv1d(xt, d.weight, d.bias, stride=2, padding=1).transpose(1, 2))
+    torch.testing.assert_close(u(x), F.conv_transpose1d(xt, u.weight, u.bias, stride=2, padding=1).transpose(1, 2))
+
+
+def test_unet_channels_compound_and_shapes_hold():
+    cfg = make_config("paper", "HalfCheetah")
+    assert cfg.prior.channels() == (32, 128, 256) and cfg.prior.horizon == 4
+    w = make_config("paper", "Walker2d")
+    assert w.prior.channels() == (32, 64, 128, 256) and w.prior.horizon == 32
+    net = TemporalUnet(4, 23, (32, 128, 256))
+    widths = [blk[0].block1.conv.out_channels for blk in net.downs]
+    assert widths == [32, 128, 256]
+    assert net(torch.randn(5, 4, 23), torch.full((5,), 3.0)).shape == (5, 4, 23)
+    assert cfg.energy.steps == 200_000 and cfg.prior.steps == 500_000 and cfg.prior.ema_decay == 0.9999
+    assert cfg.guidance.temperature == 0.5 and cfg.guidance.lambda_policy == 0.1 and cfg.prior.n_timesteps == 20
+
+
+BF16_TOL = 0.1  # max |a_bf16 - a_fp32| over first actions; mean |tau_bf16 - tau_fp32| < BF16_TOL / 2
+
+
+def test_bfloat16_samples_match_float32_within_tolerance(trained):
+    prior, es = trained["prior"], trained["energies"]
+    first = prior.normalizer.normalize(torch.as_tensor(trained["src"]["observations"][:64]))
+    outs = {}
+    for dt in ("float32", "bfloat16"):
+        s = GuidedSampler.from_models(prior, es, GuidanceConfig(dtype=dt))
+        outs[dt] = s.sample(first_obs=first, generator=torch.Generator().manual_seed(0)).trajectories
+    diff = (outs["bfloat16"] - outs["float32"]).abs()
+    assert diff[:, 0, 17:].max() < BF16_TOL, diff[:, 0, 17:].max()
+    assert diff.mean() < BF16_TOL / 2, diff.mean()
