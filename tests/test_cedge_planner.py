@@ -1,0 +1,93 @@
+"""CEDGEPlanner: SB3 predict contract, evaluate_policy/VecEnv, reproducibility, save/load checks."""
+
+from __future__ import annotations
+
+import gymnasium
+import numpy as np
+import pytest
+import torch
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.evaluation import evaluate_policy
+
+from cedge_agent import CEDGEPlanner
+from cedge_agent.config import make_config
+from cedge_agent.diffusion import TrajectoryPrior, train_prior
+from cedge_agent.energies import train_energies
+from test_cedge_helpers import one_thread, rollout_dataset
+
+_threads = pytest.fixture(scope="module", autouse=True)(one_thread)
+
+
+@pytest.fixture(scope="module")
+def planner(tmp_path_factory):
+    d = tmp_path_factory.mktemp("planner")
+    src = rollout_dataset(n_episodes=3, ep_len=40, seed=0)
+    trg = rollout_dataset(n_episodes=2, ep_len=40, seed=10)
+    cfg = make_config("smoke", "HalfCheetah")
+    prior = train_prior(src, cfg, str(d / "run"), progress=False)
+    es = train_energies(src, trg, prior, cfg, str(d / "run"), progress=False)
+    env = gymnasium.make("HalfCheetah-source")
+    p = CEDGEPlanner(prior, es, cfg.guidance, env.action_space, seed=3)
+    env.close()
+    return p, d, src
+
+
+def test_predict_single_and_batched_shapes_types_and_bounds(planner):
+    p, _, src = planner
+    a, state = p.predict(src["observations"][0])
+    assert a.shape == (6,) and a.dtype == np.float32 and state is None
+    assert np.all(a >= -1) and np.all(a <= 1)
+    ab, _ = p.predict(src["observations"][:3], state="s", episode_start=np.ones(3, bool))
+    assert ab.shape == (3, 6) and ab.dtype == np.float32
+    with pytest.raises(ValueError, match=r"observation must have shape \(17,\)"):
+        p.predict(np.zeros(11))
+
+
+def test_chosen_candidate_is_the_lowest_return_energy(planner):
+    p, _, src = planner
+    obs = torch.as_tensor(src["observations"][:2])
+    c = p.guidance.n_candidates
+    gen = torch.Generator().manual_seed(0)
+    act, chosen = p.plan(obs, gen)
+    first = p.prior.normalizer.normalize(obs).repeat_interleave(c, 0)
+    out = p.sampler.sample(first_obs=first, generator=torch.Generator().manual_seed(0), return_energies=True)
+    e = out.energies["return"].view(2, c)
+    best = out.trajectories.view(2, c, 4, 23)[torch.arange(2), e.argmin(1)]
+    torch.testing.assert_close(chosen, best)
+    torch.testing.assert_close(act, best[:, 0, 17:].clamp(-1, 1))
+
+
+def test_seed_reproducibility_and_deterministic_flag(planner):
+    p, _, src = planner
+    obs = src["observations"][:2]
+    p.set_seed(5); a1 = p.predict(obs)[0]; a2 = p.predict(obs)[0]
+    p.set_seed(5); b1 = p.predict(obs)[0]
+    np.testing.assert_array_equal(a1, b1)
+    assert not np.array_equal(a1, a2)  # stochastic planner draws fresh noise
+    d1, d2 = p.predict(obs, deterministic=True)[0], p.predict(obs, deterministic=True)[0]
+    np.testing.assert_array_equal(d1, d2)
+
+
+def test_save_load_gives_identical_actions_and_checks_the_task(planner, tmp_path):
+    p, d, src = planner
+    p.save(str(tmp_path / "agent"))
+    q = CEDGEPlanner.load(str(tmp_path / "agent"), device="cpu")
+    obs = src["observations"][:4]
+    p.set_seed(1); q.set_seed(1)
+    np.testing.assert_array_equal(p.predict(obs)[0], q.predict(obs)[0])
+    np.testing.assert_array_equal(p.predict(obs, deterministic=True)[0], q.predict(obs, deterministic=True)[0])
+    hopper = gymnasium.make("Hopper-source")
+    with pytest.raises(ValueError, match="observations of size 17"):
+        CEDGEPlanner.load(str(tmp_path / "agent"), observation_space=hopper.observation_space)
+    hopper.close()
+    other = TrajectoryPrior(p.prior.config, 17, 6, p.prior.normalizer)
+    with pytest.raises(ValueError, match="trained against prior"):
+        CEDGEPlanner.load(str(tmp_path / "agent"), prior=other)
+
+
+def test_works_with_sb3_evaluate_policy_and_vec_envs(planner):
+    p, _, _ = planner
+    venv = make_vec_env("HalfCheetah-source", n_envs=2, seed=0, env_kwargs={"max_episode_steps": 3})
+    mean, std = evaluate_policy(p, venv, n_eval_episodes=2, deterministic=True)
+    assert np.isfinite(mean) and np.isfinite(std)
+    venv.close()
