@@ -179,8 +179,8 @@ def make_config(preset: str = "paper", robot: str = "HalfCheetah", seed: int = 0
     energy = EnergyConfig()
     guidance = GuidanceConfig()
     if preset == "cpu":
-        # Measured on 2 loaded cores: ~6 prior steps/s and ~15 energy steps/s for HalfCheetah
-        # (see the report); 8k + 6k steps stay well under an hour in total.
+        # Measured on the loaded 2-core box with torch.set_num_threads(1): 0.105 s per prior step and
+        # 0.059 s per energy step (HalfCheetah, batch 64): 8k + 6k steps ~ 20 min in total.
         prior = dataclasses.replace(prior, steps=8_000, ema_decay=0.999, log_every=50, ckpt_every=1_000)
         energy = dataclasses.replace(energy, steps=6_000, lr=1e-3, log_every=50, ckpt_every=1_000)
         guidance = dataclasses.replace(guidance, dtype="bfloat16")
