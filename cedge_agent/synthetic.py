@@ -350,8 +350,8 @@ def generate_synthetic(
         "synthetic_config": dataclasses.asdict(config),
         "terminal_rule": dataclasses.asdict(rule),
         "stats": stats,
-        "synthetic_quality": quality,
-        "synthetic_quality_detail": q,
+        "quality": quality,
+        "quality_detail": q,
         # every segment is a short episode: its return is not an episode return of the task
         "return_mean": float(seg_returns.mean()),
         "return_std": float(seg_returns.std()),
@@ -390,3 +390,67 @@ def format_quality(quality: Mapping[str, float], stats: Mapping[str, Any]) -> st
         if key in quality:
             lines.append(f"  {name:<16s} {quality[key]:.4f}")
     return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------------------------------
+# CEDGE's sampler and energies behind the SampleFn / EnergyFn interface
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SamplerFns:
+    """`sample` (guided), `unguided_sample` (the prior alone) and `energy` for `generate_synthetic`."""
+
+    sample: SampleFn
+    unguided_sample: SampleFn
+    energy: EnergyFn
+
+
+def sampler_fns(
+    prior: Any, energies: Any, guidance: Any = None, energy_batch: int = 8192,
+    action_low: float | np.ndarray = -1.0, action_high: float | np.ndarray = 1.0,
+) -> SamplerFns:
+    """Wrap a trained `TrajectoryPrior` and `EnergySet` (issue 4) for generation.
+
+    Sampling is unconditioned (no first-state inpainting): every segment starts from Gaussian
+    noise at the guidance temperature, guided by the enabled energy terms of `guidance`
+    (a GuidanceConfig; default: all three). Segments come back in env scale: observations
+    unnormalized with the prior's normalizer, actions as sampled (the prior's action scale, i.e.
+    the env's), clipped to [action_low, action_high] ([-1, 1] for every robot here). `energy` evaluates E1 (domain)
+    and E2 (return, = -J) at noise level 0 on the normalized clean segments, in chunks.
+    """
+    import torch
+
+    from cedge_agent.config import GuidanceConfig
+    from cedge_agent.sampler import GuidedSampler
+
+    g = guidance or GuidanceConfig()
+    guided = GuidedSampler.from_models(prior, energies, g)
+    unguided = GuidedSampler.from_models(prior, None, g)
+    norm = prior.normalizer.to(prior.device)
+    od = prior.obs_dim
+    low = torch.as_tensor(np.broadcast_to(np.asarray(action_low, np.float32), (prior.act_dim,)).copy(), device=prior.device)
+    high = torch.as_tensor(np.broadcast_to(np.asarray(action_high, np.float32), (prior.act_dim,)).copy(), device=prior.device)
+
+    def to_env(x: "torch.Tensor") -> tuple[np.ndarray, np.ndarray]:
+        obs = norm.unnormalize(x[..., :od]).cpu().numpy().astype(np.float32)
+        act = torch.maximum(torch.minimum(x[..., od:].float(), high), low).cpu().numpy().astype(np.float32)
+        return obs, act
+
+    def make_sample(sampler: GuidedSampler) -> SampleFn:
+        def sample(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+            gen = torch.Generator(device=prior.device).manual_seed(int(seed))
+            return to_env(sampler.sample(n, generator=gen).trajectories)
+
+        return sample
+
+    def energy(obs: np.ndarray, act: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        e1, e2 = [], []
+        for i in range(0, len(obs), energy_batch):
+            o = torch.as_tensor(obs[i : i + energy_batch], device=prior.device)
+            a = torch.as_tensor(act[i : i + energy_batch], device=prior.device)
+            e = guided.evaluate_energies(torch.cat([norm.normalize(o), a], -1), 0)
+            e1.append(e["domain"].cpu().numpy()), e2.append(e["return"].cpu().numpy())
+        return np.concatenate(e1), np.concatenate(e2)
+
+    return SamplerFns(sample=make_sample(guided), unguided_sample=make_sample(unguided), energy=energy)

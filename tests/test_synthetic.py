@@ -125,7 +125,7 @@ def test_generation_pipeline_writes_dataset_with_quality(tmp_path):
     assert arrays["observations"].shape == (meta["stats"]["n_segments_kept"] * (h - 1), 17)
     assert arrays["actions"].shape[1] == 6 and arrays["rewards"].shape == (len(arrays["observations"]),)
     assert all(np.isfinite(arrays[k]).all() for k in ("observations", "actions", "rewards", "next_observations"))
-    q = meta["synthetic_quality"]
+    q = meta["quality"]
     assert q["guided_filtered_dynamics_rmse"] < 1e-4 and q["guided_dynamics_rmse"] < 1e-4
     assert q["source_replayed_dynamics_rmse"] > 100 * q["guided_dynamics_rmse"]
     back = read_dataset(str(tmp_path / "syn.hdf5"))
@@ -133,3 +133,57 @@ def test_generation_pipeline_writes_dataset_with_quality(tmp_path):
     assert back.metadata["stats"]["horizon"] == h
     np.testing.assert_array_equal(back["observations"], arrays["observations"])
     assert back["timeouts"].sum() == meta["stats"]["n_segments_kept"]  # one short episode per segment
+
+
+def test_smoke_generation_with_the_cedge_sampler(tmp_path):
+    """A real (smoke-trained) prior + energies through sampler_fns -> generate_synthetic -> file."""
+    import torch
+
+    from cedge_agent.config import make_config
+    from cedge_agent.diffusion import train_prior
+    from cedge_agent.energies import train_energies
+    from cedge_agent.rewards import RewardConfig, train_reward_model
+    from cedge_agent.synthetic import sampler_fns
+    from odrl_envs.datasets.hdf5io import read_dataset
+    from test_cedge_helpers import rollout_dataset
+
+    prev = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        target = "HalfCheetah-gravity-0.5"
+        src = rollout_dataset("HalfCheetah-source", n_episodes=3, ep_len=40, seed=0)
+        trg = rollout_dataset(target, n_episodes=2, ep_len=40, seed=10)
+        cfg = make_config("smoke", "HalfCheetah")
+        prior = train_prior(src, cfg, str(tmp_path / "run"), progress=False)
+        es = train_energies(src, trg, prior, cfg, str(tmp_path / "run"), progress=False, task=target)
+        reward = train_reward_model([src, trg], RewardConfig(hidden_dim=32, steps=50), progress=False)
+        fns = sampler_fns(prior, es, cfg.guidance)
+        syn = SyntheticConfig(budget_transitions=300, batch_segments=40, keep_domain=0.5, keep_return=0.5,
+                              quality_transitions=50, unguided_segments=16)
+        arrays, meta = generate_synthetic(
+            target, fns.sample, fns.energy, reward.predict, syn, out_path=str(tmp_path / "syn.hdf5"),
+            unguided_sample_fn=fns.unguided_sample, source_data=src, progress=False, verbose=False,
+        )
+        # determinism: the same seed gives the same segments
+        o1, _ = fns.sample(3, 5)
+        o2, _ = fns.sample(3, 5)
+        np.testing.assert_array_equal(o1, o2)
+    finally:
+        torch.set_num_threads(prev)
+    h = prior.horizon
+    n_seg = meta["stats"]["n_segments_generated"]
+    assert h == 4 and n_seg == 40 + 40 + 20  # batches of 40 until the budget of 300 transitions (3 per segment)
+    assert meta["stats"]["n_segments_kept"] == n_kept(n_kept(n_seg - meta["stats"]["n_segments_nonfinite"], 0.5), 0.5)
+    n = len(arrays["observations"])
+    assert arrays["observations"].shape == (n, 17) and arrays["next_observations"].shape == (n, 17)
+    assert arrays["actions"].shape == (n, 6) and np.all(np.abs(arrays["actions"]) <= 1)
+    assert n == meta["stats"]["n_segments_kept"] * (h - 1)  # HalfCheetah never terminates
+    assert not arrays["terminals"].any()
+    assert all(np.isfinite(arrays[k]).all() for k in ("observations", "actions", "rewards", "next_observations"))
+    q = meta["quality"]
+    assert set(q) == {"guided_dynamics_rmse", "guided_filtered_dynamics_rmse", "unguided_dynamics_rmse",
+                      "source_replayed_dynamics_rmse"}
+    assert all(np.isfinite(v) for v in q.values())
+    back = read_dataset(str(tmp_path / "syn.hdf5"), task=target)
+    assert back.metadata["kind"] == "synthetic" and back.metadata["quality"] == q
+    assert back.metadata["n_transitions"] == n
