@@ -11,6 +11,15 @@ import torch
 
 from cedge_agent.iql import IQL, IQLConfig, MixedSampler, fit_normalizer, train_iql, validate_dataset
 
+@pytest.fixture(scope="module", autouse=True)
+def _one_thread():
+    """Two intra-op threads contend with the background jobs on this shared 2-core machine."""
+    prev = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(prev)
+
+
 SMALL = IQLConfig(hidden_dim=64, max_steps=1500, eval_every=0, log_every=500, checkpoint_every=500, batch_size=128)
 
 
@@ -31,11 +40,11 @@ def bandit(n: int, seed: int) -> dict[str, np.ndarray]:
     }
 
 
-@pytest.fixture(scope="module")
-def trained(tmp_path_factory):
-    torch.set_num_threads(1)
+@pytest.fixture(scope="module", params=["float32", "bfloat16"])
+def trained(request, tmp_path_factory):
     run = tmp_path_factory.mktemp("iql")
-    learner = train_iql([bandit(4000, 0)], run, SMALL, progress=False, export=False)
+    cfg = dataclasses.replace(SMALL, matmul_dtype=request.param)
+    learner = train_iql([bandit(4000, 0)], run, cfg, progress=False, export=False)
     return learner, run
 
 
@@ -73,7 +82,6 @@ def test_run_dir_contents(trained):
 
 
 def test_resume_continues_exactly(tmp_path):
-    torch.set_num_threads(1)
     cfg = dataclasses.replace(SMALL, max_steps=60, log_every=20, checkpoint_every=30)
     data = [bandit(500, 0), bandit(300, 5)]
     straight = train_iql(data, tmp_path / "a", cfg, batch_sizes=[32, 16], progress=False, export=False)

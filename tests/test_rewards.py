@@ -9,6 +9,15 @@ import torch
 from cedge_agent.rewards import RewardConfig, RewardModel, train_reward_model
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _one_thread():
+    """Two intra-op threads contend with the background jobs on this shared 2-core machine."""
+    prev = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(prev)
+
+
 def known_reward(obs, act, nxt):
     # a velocity read from s' minus a control cost (as the locomotion rewards), plus a nonlinear term of s
     return nxt[:, 1] - 0.1 * np.square(act).sum(1) + 0.5 * np.sin(obs[:, 2])
@@ -24,7 +33,6 @@ def transitions(n: int, seed: int, scale: float = 1.0) -> dict[str, np.ndarray]:
 
 
 def test_fits_known_reward(tmp_path):
-    torch.set_num_threads(1)
     cfg = RewardConfig(hidden_dim=128, steps=3000, batch_size=64, log_every=1000, checkpoint_every=1000)
     model = train_reward_model([transitions(4000, 0), transitions(1000, 1, scale=2.0)], cfg, tmp_path, progress=False)
     test = transitions(2000, 2)
@@ -39,7 +47,6 @@ def test_fits_known_reward(tmp_path):
 
 
 def test_resume_matches_straight_run(tmp_path):
-    torch.set_num_threads(1)
     data = [transitions(500, 0)]
     cfg = RewardConfig(hidden_dim=32, steps=40, checkpoint_every=20, log_every=20)
     straight = train_reward_model(data, cfg, tmp_path / "a", progress=False)
