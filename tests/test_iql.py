@@ -139,3 +139,31 @@ def test_bad_input_is_named():
     learner = IQL(3, 1, SMALL)
     with pytest.raises(ValueError, match="observation shape"):
         learner.predict(np.zeros(4, np.float32))
+
+
+def test_periodic_evaluation_in_the_target_world(tmp_path):
+    import gymnasium
+
+    import odrl_envs  # noqa: F401
+    from cedge_agent.iql import evaluate_policy_in_env
+    from odrl_envs.scores import normalized_score
+
+    task = "HalfCheetah-gravity-0.5"
+    rng = np.random.default_rng(0)
+    n = 300
+    data = {
+        "observations": rng.normal(size=(n, 17)).astype(np.float32), "actions": rng.uniform(-1, 1, (n, 6)).astype(np.float32),
+        "rewards": rng.normal(size=n).astype(np.float32), "next_observations": rng.normal(size=(n, 17)).astype(np.float32),
+        "terminals": np.zeros(n, bool), "timeouts": np.zeros(n, bool),
+    }
+    cfg = dataclasses.replace(SMALL, hidden_dim=16, max_steps=40, eval_every=20, eval_episodes=2, log_every=10)
+    short = lambda: gymnasium.make(task, max_episode_steps=15)  # noqa: E731
+    learner = train_iql([data], tmp_path, cfg, eval_env=short, task=task, progress=False, export=True)
+    rows = list(csv.DictReader(open(tmp_path / "log.csv")))
+    evaluated = [int(r["step"]) for r in rows if r["eval_return_mean"]]
+    assert evaluated == [20, 40] and [int(r["step"]) for r in rows] == [10, 20, 30, 40]
+    last = rows[-1]
+    assert float(last["eval_normalized_score"]) == pytest.approx(normalized_score(task, float(last["eval_return_mean"])), rel=1e-6)
+    again = evaluate_policy_in_env(learner, short, n_episodes=2, seed=cfg.seed + 10_000, task=task)
+    assert again["eval_return_mean"] == pytest.approx(float(last["eval_return_mean"]), rel=1e-5)
+    assert (tmp_path / "policy.zip").exists()
