@@ -15,7 +15,9 @@ Pipeline (CEDGE-Policy)::
 Terminal flags (decision): a synthetic transition is terminal when its s' violates the task's
 gymnasium v5 health rule, read from the task's own env (`terminal_rule`); the segment's later
 transitions are dropped, because the episode would have ended there. HalfCheetah never
-terminates. Every segment's last kept transition carries `timeouts = True`, so each segment is one
+terminates. A segment whose first state already violates the rule is discarded before filtering
+(its episode would have ended earlier; counted in stats["n_segments_unhealthy_start"]), so the
+filter fractions apply to the valid segments. Every segment's last kept transition carries `timeouts = True`, so each segment is one
 (short) episode in the D4RL layout and no transition bootstraps across segments.
 The rules, on observation o = [qpos[skip:], qvel] (x, and y for Ant, left out):
 - Hopper: healthy iff all(state_min < o[1:] < state_max), z_min < o[0] < z_max, angle_min < o[1] <
@@ -268,7 +270,7 @@ def generate_synthetic(
     rule = terminal_rule(task)
     t0 = time.perf_counter()
     obs_parts, act_parts, e1_parts, e2_parts = [], [], [], []
-    generated, batch_i, n_nonfinite = 0, 0, 0
+    generated, batch_i, n_nonfinite, n_unhealthy_start = 0, 0, 0, 0
     bar = tqdm(total=config.budget_transitions, desc="synthetic transitions", unit="tr", disable=not progress, dynamic_ncols=True)
     horizon = None
     while generated < config.budget_transitions:
@@ -284,6 +286,10 @@ def generate_synthetic(
         finite = np.isfinite(o).all((1, 2)) & np.isfinite(a).all((1, 2))
         n_nonfinite += int((~finite).sum())
         o, a = o[finite], a[finite]
+        # a segment that starts in an unhealthy state belongs to an episode that had already ended
+        healthy_start = ~rule(o[:, 0])
+        n_unhealthy_start += int((~healthy_start).sum())
+        o, a = o[healthy_start], a[healthy_start]
         e1, e2 = energy_fn(o, a)
         obs_parts.append(o), act_parts.append(a)
         e1_parts.append(np.asarray(e1, np.float64).reshape(-1)), e2_parts.append(np.asarray(e2, np.float64).reshape(-1))
@@ -296,7 +302,10 @@ def generate_synthetic(
     obs, act = np.concatenate(obs_parts), np.concatenate(act_parts)
     e1, e2 = np.concatenate(e1_parts), np.concatenate(e2_parts)
     if len(obs) == 0:
-        raise RuntimeError("generate_synthetic: every sampled segment was non-finite; check the sampler and guidance scale")
+        raise RuntimeError(
+            "generate_synthetic: every sampled segment was non-finite or started in an unhealthy state; "
+            "check the sampler, its prior and the guidance scale"
+        )
 
     kept = np.sort(two_stage_filter(e1, e2, config.keep_domain, config.keep_return))
     trans = segments_to_transitions(obs[kept], act[kept], rule)
@@ -325,8 +334,10 @@ def generate_synthetic(
 
     seg_returns = np.bincount(seg_index, weights=trans["rewards"].astype(np.float64), minlength=len(kept))
     stats = {
-        "n_segments_generated": int(len(obs) + n_nonfinite),
+        "n_segments_generated": int(len(obs) + n_nonfinite + n_unhealthy_start),
         "n_segments_nonfinite": int(n_nonfinite),
+        "n_segments_unhealthy_start": int(n_unhealthy_start),
+        "n_segments_valid": int(len(obs)),
         "n_segments_after_domain_filter": int(n_kept(len(obs), config.keep_domain)),
         "n_segments_kept": int(len(kept)),
         "n_transitions_generated": int(len(obs) * (horizon - 1)),

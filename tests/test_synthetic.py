@@ -173,7 +173,8 @@ def test_smoke_generation_with_the_cedge_sampler(tmp_path):
     h = prior.horizon
     n_seg = meta["stats"]["n_segments_generated"]
     assert h == 4 and n_seg == 40 + 40 + 20  # batches of 40 until the budget of 300 transitions (3 per segment)
-    assert meta["stats"]["n_segments_kept"] == n_kept(n_kept(n_seg - meta["stats"]["n_segments_nonfinite"], 0.5), 0.5)
+    assert meta["stats"]["n_segments_kept"] == n_kept(n_kept(meta["stats"]["n_segments_valid"], 0.5), 0.5)
+    assert meta["stats"]["n_segments_valid"] == n_seg - meta["stats"]["n_segments_nonfinite"]  # HalfCheetah: all healthy
     n = len(arrays["observations"])
     assert arrays["observations"].shape == (n, 17) and arrays["next_observations"].shape == (n, 17)
     assert arrays["actions"].shape == (n, 6) and np.all(np.abs(arrays["actions"]) <= 1)
@@ -187,3 +188,26 @@ def test_smoke_generation_with_the_cedge_sampler(tmp_path):
     back = read_dataset(str(tmp_path / "syn.hdf5"), task=target)
     assert back.metadata["kind"] == "synthetic" and back.metadata["quality"] == q
     assert back.metadata["n_transitions"] == n
+
+
+def test_hopper_generation_drops_unhealthy_starts_and_flags_terminals():
+    h = 6
+
+    def sample_fn(n, seed):
+        o, a = _rollout_segments("Hopper-source", n, h, seed)
+        o[::3, 0, 0] = 0.1  # every third segment starts fallen (z < 0.7): unhealthy
+        o[1::3, 3, 1] = 0.5  # and some reach a tilted (terminal) s' at step 3
+        return o, a
+
+    cfg = SyntheticConfig(budget_transitions=5 * 30, batch_segments=30, keep_domain=1.0, keep_return=1.0, quality_transitions=0)
+    arrays, meta = generate_synthetic(
+        "Hopper-source", sample_fn, lambda o, a: (np.zeros(len(o)), np.zeros(len(o))), lambda s, a, s2: np.zeros(len(s)),
+        cfg, progress=False, verbose=False,
+    )
+    st = meta["stats"]
+    assert st["n_segments_generated"] == 30 and st["n_segments_unhealthy_start"] == 10 and st["n_segments_kept"] == 20
+    rule = terminal_rule("Hopper-source")
+    np.testing.assert_array_equal(arrays["terminals"], rule(arrays["next_observations"]))
+    # the 10 tilted segments end in a terminal after 3 transitions; the other 10 keep all h - 1
+    assert arrays["terminals"].sum() == 10 and len(arrays["observations"]) == 10 * 3 + 10 * (h - 1)
+    assert (arrays["terminals"] | arrays["timeouts"]).sum() == 20
