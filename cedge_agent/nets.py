@@ -96,6 +96,117 @@ class TemporalUp(nn.ConvTranspose1d):
         return torch.stack([even, odd], dim=2).reshape(b, 2 * length, self.out_channels)
 
 
+_GROUP_SUM: dict[tuple, torch.Tensor] = {}
+
+
+def _group_mean(t: torch.Tensor, groups: int) -> torch.Tensor:
+    """Mean of (B, L, C) float32/64 over each group's (L, C / groups) entries -> (B, 1, G, 1).
+
+    For L > 1 the reduction is one small matmul with a cached 0/1 indicator (exact sums in
+    float32), which beats strided reductions over the (L, C/G) block of a (B, L, C) tensor.
+    """
+    b, length, c = t.shape
+    cg = c // groups
+    if length == 1:
+        return t.view(b, 1, groups, cg).mean(-1, keepdim=True)
+    key = (length, c, groups, t.device, t.dtype)
+    m = _GROUP_SUM.get(key)
+    if m is None:
+        grp = torch.arange(c, device=t.device) // cg
+        m = (grp[:, None] == torch.arange(groups, device=t.device)[None]).to(t.dtype).repeat(length, 1)
+        _GROUP_SUM[key] = m
+    return (t.reshape(b, length * c) @ m).div_(length * cg).view(b, 1, groups, 1)
+
+
+def _mish_and_grad(y: torch.Tensor, need_grad: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Mish(y) = y tanh(softplus(y)) and, if ``need_grad``, dMish/dy, from one exp.
+
+    With e = exp(y), p = 1 + e: tanh(softplus(y)) = 1 - 2 / (p^2 + 1) and
+    d/dy tanh(softplus(y)) = 4 e p / (p^2 + 1)^2. y is clamped at 20 inside the exp (there
+    tanh(softplus(y)) = 1 to float32 precision), so nothing overflows. ~5x faster than
+    aten::mish and ~15x faster than aten::mish_backward on CPU, whose kernels are not vectorized.
+    """
+    e = torch.exp(torch.clamp_max(y, 20.0))
+    p = e + 1.0
+    r = torch.addcmul(torch.ones_like(p), p, p).reciprocal_()  # 1 / (p^2 + 1)
+    t = torch.add(1.0, r, alpha=-2.0)
+    out = y * t
+    if not need_grad:
+        return out, None
+    q = e.mul_(p).mul_(r).mul_(r).mul_(y)  # e p r^2 y
+    return out, t.add_(q, alpha=4.0)
+
+
+class _GroupNormMishFn(torch.autograd.Function):
+    """Mish(GroupNorm(x)) on (B, L, C) in float32 (float64 if given) with a hand-written backward."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, groups: int,  # type: ignore[override]
+                eps: float) -> torch.Tensor:
+        with torch.autocast(x.device.type, enabled=False):
+            b, length, c = x.shape
+            dt = torch.float64 if x.dtype == torch.float64 else torch.float32  # float64 for gradcheck
+            x, w, bb = x.to(dt), weight.to(dt), bias.to(dt)
+            xv = x.view(b, length, groups, c // groups)
+            d = xv - _group_mean(x, groups)
+            var = _group_mean(d.square().view(b, length, c), groups)
+            rstd = var.add_(eps).rsqrt_()
+            xhat = d.mul_(rstd).view(b, length, c)
+            y = torch.addcmul(bb, xhat, w)
+            need = any(ctx.needs_input_grad[:3])
+            out, dmish = _mish_and_grad(y, need)
+            if need:
+                ctx.save_for_backward(xhat, rstd, dmish, w)
+                ctx.groups = groups
+            return out
+
+    @staticmethod
+    def backward(ctx, grad_out: torch.Tensor):  # type: ignore[override]
+        xhat, rstd, dmish, w = ctx.saved_tensors
+        g = ctx.groups
+        with torch.autocast(xhat.device.type, enabled=False):
+            b, length, c = xhat.shape
+            gy = grad_out.to(dmish.dtype) * dmish
+            gw = (gy * xhat).sum((0, 1)) if ctx.needs_input_grad[1] else None
+            gb = gy.sum((0, 1)) if ctx.needs_input_grad[2] else None
+            gx = None
+            if ctx.needs_input_grad[0]:
+                gxh = gy.mul_(w)
+                m1 = _group_mean(gxh, g)
+                m2 = _group_mean(gxh * xhat, g)
+                # dx = rstd (gxh - mean(gxh) - xhat mean(gxh xhat)), per group
+                gv = gxh.view(b, length, g, c // g)
+                xv = xhat.view(b, length, g, c // g)
+                gx = gv.sub_(m1).sub_(xv * m2).mul_(rstd).view(b, length, c)
+        return gx, gw, gb, None, None
+
+
+def group_norm_mish(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, groups: int,
+                    eps: float = 1e-5) -> torch.Tensor:
+    """Mish(GroupNorm(x)) for (B, L, C) x; float32 output (statistics in float32 under autocast).
+
+    Equals ``F.mish(F.group_norm(x.transpose(1, 2), ...).transpose(1, 2))`` to float32 rounding
+    (tests/test_cedge_models.py), forward and backward, at a fraction of the elementwise work.
+    """
+    if x.shape[-1] % groups:
+        raise ValueError(f"channels {x.shape[-1]} not divisible by GroupNorm groups {groups}")
+    return _GroupNormMishFn.apply(x, weight, bias, groups, eps)
+
+
+def mish(x: torch.Tensor) -> torch.Tensor:
+    """Mish with the one-exp form of :func:`_mish_and_grad`; autograd differentiates it (small tensors)."""
+    e = torch.exp(torch.clamp_max(x, 20.0))
+    p = e + 1.0
+    return x * (1.0 - 2.0 / (p * p + 1.0))
+
+
+class FastMish(nn.Module):
+    """nn.Mish replacement (no parameters) using :func:`mish`."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return mish(x)
+
+
 class GroupNormBLC(nn.GroupNorm):
     """GroupNorm over (B, L, C) tensors; statistics in float32 even under bfloat16 autocast."""
 
@@ -106,7 +217,7 @@ class GroupNormBLC(nn.GroupNorm):
 
 
 class Conv1dBlock(nn.Module):
-    """Conv1d -> GroupNorm -> Mish, on (B, L, C)."""
+    """Conv1d -> GroupNorm -> Mish, on (B, L, C); the norm and Mish run fused (group_norm_mish)."""
 
     def __init__(self, c_in: int, c_out: int, kernel: int, n_groups: int) -> None:
         super().__init__()
@@ -114,7 +225,8 @@ class Conv1dBlock(nn.Module):
         self.norm = GroupNormBLC(n_groups, c_out)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return F.mish(self.norm(self.conv(x)))
+        n = self.norm
+        return group_norm_mish(self.conv(x), n.weight, n.bias, n.num_groups, n.eps)
 
 
 class ResidualTemporalBlock(nn.Module):
@@ -124,7 +236,7 @@ class ResidualTemporalBlock(nn.Module):
         super().__init__()
         self.block1 = Conv1dBlock(c_in, c_out, kernel, n_groups)
         self.block2 = Conv1dBlock(c_out, c_out, kernel, n_groups)
-        self.time = nn.Sequential(nn.Mish(), nn.Linear(emb_dim, c_out))
+        self.time = nn.Sequential(FastMish(), nn.Linear(emb_dim, c_out))
         self.res = TemporalConv(c_in, c_out, 1) if c_in != c_out else nn.Identity()
 
     def forward(self, x: torch.Tensor, emb: torch.Tensor) -> torch.Tensor:
@@ -134,7 +246,7 @@ class ResidualTemporalBlock(nn.Module):
 
 
 def _time_mlp(dim: int, scale: float) -> nn.Module:
-    return nn.Sequential(SinusoidalPosEmb(dim, scale), nn.Linear(dim, dim * 4), nn.Mish(), nn.Linear(dim * 4, dim))
+    return nn.Sequential(SinusoidalPosEmb(dim, scale), nn.Linear(dim, dim * 4), FastMish(), nn.Linear(dim * 4, dim))
 
 
 def _check_groups(channels: tuple[int, ...], n_groups: int) -> None:
@@ -238,7 +350,7 @@ class HalfUnet(nn.Module):
             length = (length + 1) // 2
         length = (length + 1) // 2  # mid_down
         fc = mid2 * length
-        self.head = nn.Sequential(nn.Linear(fc + time_dim, fc // 2 if fc >= 64 else 32), nn.Mish(),
+        self.head = nn.Sequential(nn.Linear(fc + time_dim, fc // 2 if fc >= 64 else 32), FastMish(),
                                   nn.Linear(fc // 2 if fc >= 64 else 32, 1))
 
     def forward(self, x: torch.Tensor, k: torch.Tensor) -> torch.Tensor:

@@ -136,3 +136,32 @@ def test_bfloat16_samples_match_float32_within_tolerance(trained):
     diff = (outs["bfloat16"] - outs["float32"]).abs()
     assert diff[:, 0, 17:].max() < BF16_TOL, diff[:, 0, 17:].max()
     assert diff.mean() < BF16_TOL / 2, diff.mean()
+
+
+@pytest.mark.parametrize("length,channels", [(1, 16), (2, 32), (5, 16)])
+def test_fused_group_norm_mish_equals_the_reference_forward_and_backward(length, channels):
+    # the fused op must equal Mish(GroupNorm) of torch, values and all three gradients, to
+    # float32 rounding; and its hand-written backward must pass a float64 numerical gradcheck
+    from cedge_agent.nets import group_norm_mish
+    torch.manual_seed(length)
+    x = (torch.randn(6, length, channels) * 3 + 1).requires_grad_(True)
+    w = (torch.randn(channels) + 1).requires_grad_(True)
+    b = torch.randn(channels).requires_grad_(True)
+    go = torch.randn(6, length, channels)
+    ref = F.mish(F.group_norm(x.transpose(1, 2), 4, w, b, 1e-5).transpose(1, 2))
+    out = group_norm_mish(x, w, b, 4)
+    torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-5)
+    g_ref = torch.autograd.grad(ref, (x, w, b), go)
+    g_out = torch.autograd.grad(out, (x, w, b), go)
+    for a, r in zip(g_out, g_ref):
+        torch.testing.assert_close(a, r, rtol=1e-4, atol=1e-4)
+    xd, wd, bd = (t.detach().double().requires_grad_(True) for t in (x[:2], w, b))
+    assert torch.autograd.gradcheck(lambda x_, w_, b_: group_norm_mish(x_, w_, b_, 4), (xd, wd, bd))
+
+
+def test_fast_mish_equals_torch_mish_without_overflow():
+    from cedge_agent.nets import mish
+    x = torch.linspace(-60.0, 100.0, 20001)
+    y = mish(x)
+    assert torch.isfinite(y).all()
+    torch.testing.assert_close(y, F.mish(x), rtol=1e-5, atol=2e-6)
