@@ -38,12 +38,42 @@ class SinusoidalPosEmb(nn.Module):
         return torch.cat([arg.sin(), arg.cos()], dim=-1)
 
 
-class TemporalConv(nn.Conv1d):
+def _compute_dtype(x: torch.Tensor) -> torch.dtype:
+    """The dtype a matmul on ``x`` runs in: the autocast dtype when autocast is on, else x's."""
+    dev = x.device.type
+    return torch.get_autocast_dtype(dev) if torch.is_autocast_enabled(dev) else x.dtype
+
+
+class _MatrixCache:
+    """Mixin for the conv layers: their matmul matrices (taps permuted/concatenated, cast to the
+    compute dtype) are built once and reused while the weight is frozen.
+
+    A cached matrix is reused only while the weight's storage and in-place version are unchanged
+    (optimizer steps and ``load_state_dict`` bump the version), and never when autograd must
+    reach the weight (grad enabled and ``weight.requires_grad``): training is unaffected.
+    """
+
+    def _matrix(self, key: object, dtype: torch.dtype, build) -> torch.Tensor:
+        w = self.weight
+        if torch.is_grad_enabled() and w.requires_grad:
+            return build(w).to(dtype)
+        cache = self.__dict__.setdefault("_mat_cache", {})
+        tag = (w._version, w.data_ptr(), w.device, dtype)
+        hit = cache.get(key)
+        if hit is not None and hit[0] == tag:
+            return hit[1]
+        m = build(w.detach()).to(dtype).contiguous()
+        cache[key] = (tag, m)
+        return m
+
+
+class TemporalConv(_MatrixCache, nn.Conv1d):
     """'Same'-padded, stride-1 Conv1d on (B, L, C) tensors, computed as one matmul over the taps.
 
     Taps that can only ever see zero padding (kernel wider than 2L - 1) are dropped, which is
     exact and saves most of the work at the deep, short levels (H = 4 -> L = 2, 1). The weight
-    keeps the nn.Conv1d layout (C_out, C_in, K).
+    keeps the nn.Conv1d layout (C_out, C_in, K). Under autocast the input is cast BEFORE the
+    im2col copies (half the bytes); the numerics are those of autocast's own cast.
     """
 
     def __init__(self, c_in: int, c_out: int, kernel: int) -> None:
@@ -56,15 +86,17 @@ class TemporalConv(nn.Conv1d):
         length = x.shape[1]
         c = self.kernel_size[0] // 2
         r = min(c, length - 1)
-        w = self.weight[:, :, c - r : c + r + 1]
+        dt = _compute_dtype(x)
+        x = x.to(dt)
+        w = self._matrix(r, dt, lambda w: w[:, :, c - r : c + r + 1].permute(0, 2, 1).reshape(w.shape[0], -1))
         if r == 0:
-            return F.linear(x, w[:, :, 0], self.bias)
+            return F.linear(x, w, self.bias)
         xp = F.pad(x, (0, 0, r, r))
         cols = torch.cat([xp[:, j : j + length] for j in range(2 * r + 1)], dim=-1)
-        return F.linear(cols, w.permute(0, 2, 1).reshape(w.shape[0], -1), self.bias)
+        return F.linear(cols, w, self.bias)
 
 
-class TemporalDown(nn.Conv1d):
+class TemporalDown(_MatrixCache, nn.Conv1d):
     """Conv1d(C, C, 3, stride=2, padding=1) on (B, L, C): L -> ceil(L / 2)."""
 
     def __init__(self, channels: int) -> None:
@@ -72,12 +104,14 @@ class TemporalDown(nn.Conv1d):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         l_out = (x.shape[1] - 1) // 2 + 1
-        xp = F.pad(x, (0, 0, 1, 1))
+        dt = _compute_dtype(x)
+        xp = F.pad(x.to(dt), (0, 0, 1, 1))
         cols = torch.cat([xp[:, j : j + 2 * (l_out - 1) + 1 : 2] for j in range(3)], dim=-1)
-        return F.linear(cols, self.weight.permute(0, 2, 1).reshape(self.out_channels, -1), self.bias)
+        w = self._matrix("down", dt, lambda w: w.permute(0, 2, 1).reshape(w.shape[0], -1))
+        return F.linear(cols, w, self.bias)
 
 
-class TemporalUp(nn.ConvTranspose1d):
+class TemporalUp(_MatrixCache, nn.ConvTranspose1d):
     """ConvTranspose1d(C, C, 4, stride=2, padding=1) on (B, L, C): L -> 2L, as two matmuls.
 
     out[2m] = W1' x[m] + W3' x[m-1] and out[2m+1] = W2' x[m] + W0' x[m+1] (W_j' = weight[:, :, j]^T).
@@ -88,11 +122,13 @@ class TemporalUp(nn.ConvTranspose1d):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         b, length, c = x.shape
-        w = self.weight  # (C_in, C_out, 4)
-        xp = F.pad(x, (0, 0, 1, 1))
+        dt = _compute_dtype(x)
+        xp = F.pad(x.to(dt), (0, 0, 1, 1))
         prev, cur, nxt = xp[:, :length], xp[:, 1 : length + 1], xp[:, 2:]
-        even = F.linear(torch.cat([cur, prev], -1), torch.cat([w[:, :, 1].T, w[:, :, 3].T], 1), self.bias)
-        odd = F.linear(torch.cat([cur, nxt], -1), torch.cat([w[:, :, 2].T, w[:, :, 0].T], 1), self.bias)
+        w_even = self._matrix("even", dt, lambda w: torch.cat([w[:, :, 1].T, w[:, :, 3].T], 1))
+        w_odd = self._matrix("odd", dt, lambda w: torch.cat([w[:, :, 2].T, w[:, :, 0].T], 1))
+        even = F.linear(torch.cat([cur, prev], -1), w_even, self.bias)
+        odd = F.linear(torch.cat([cur, nxt], -1), w_odd, self.bias)
         return torch.stack([even, odd], dim=2).reshape(b, 2 * length, self.out_channels)
 
 
@@ -119,22 +155,18 @@ def _group_mean(t: torch.Tensor, groups: int) -> torch.Tensor:
 
 
 def _mish_and_grad(y: torch.Tensor, need_grad: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """Mish(y) = y tanh(softplus(y)) and, if ``need_grad``, dMish/dy, from one exp.
+    """Mish(y) = y tanh(log1p(exp(y))) and, if ``need_grad``, dMish/dy = t + y sigmoid(y) (1 - t^2).
 
-    With e = exp(y), p = 1 + e: tanh(softplus(y)) = 1 - 2 / (p^2 + 1) and
-    d/dy tanh(softplus(y)) = 4 e p / (p^2 + 1)^2. y is clamped at 20 inside the exp (there
-    tanh(softplus(y)) = 1 to float32 precision), so nothing overflows. ~5x faster than
-    aten::mish and ~15x faster than aten::mish_backward on CPU, whose kernels are not vectorized.
+    Written with vectorized kernels only (exp, log1p, tanh, sigmoid): aten::mish and
+    aten::mish_backward are scalar loops on CPU, ~5x and ~15x slower. exp overflowing to inf for
+    y > 88 is harmless: log1p(inf) = inf and tanh(inf) = 1.
     """
-    e = torch.exp(torch.clamp_max(y, 20.0))
-    p = e + 1.0
-    r = torch.addcmul(torch.ones_like(p), p, p).reciprocal_()  # 1 / (p^2 + 1)
-    t = torch.add(1.0, r, alpha=-2.0)
+    t = torch.exp(y).log1p_().tanh_()
     out = y * t
     if not need_grad:
         return out, None
-    q = e.mul_(p).mul_(r).mul_(r).mul_(y)  # e p r^2 y
-    return out, t.add_(q, alpha=4.0)
+    sg = torch.sigmoid(y)
+    return out, torch.addcmul(sg, sg, t.square(), value=-1.0).mul_(y).add_(t)
 
 
 class _GroupNormMishFn(torch.autograd.Function):
@@ -151,9 +183,12 @@ class _GroupNormMishFn(torch.autograd.Function):
             d = xv - _group_mean(x, groups)
             var = _group_mean(d.square().view(b, length, c), groups)
             rstd = var.add_(eps).rsqrt_()
-            xhat = d.mul_(rstd).view(b, length, c)
-            y = torch.addcmul(bb, xhat, w)
             need = any(ctx.needs_input_grad[:3])
+            if need:
+                xhat = d.mul_(rstd).view(b, length, c)
+                y = torch.addcmul(bb, xhat, w)
+            else:  # scale and shift in one pass: y = d * (rstd w) + b
+                y = torch.addcmul(bb.view(groups, -1), d, rstd * w.view(groups, -1)).view(b, length, c)
             out, dmish = _mish_and_grad(y, need)
             if need:
                 ctx.save_for_backward(xhat, rstd, dmish, w)
@@ -177,7 +212,7 @@ class _GroupNormMishFn(torch.autograd.Function):
                 # dx = rstd (gxh - mean(gxh) - xhat mean(gxh xhat)), per group
                 gv = gxh.view(b, length, g, c // g)
                 xv = xhat.view(b, length, g, c // g)
-                gx = gv.sub_(m1).sub_(xv * m2).mul_(rstd).view(b, length, c)
+                gx = gv.mul_(rstd).sub_(rstd * m1).addcmul_(xv, rstd * m2, value=-1.0).view(b, length, c)
         return gx, gw, gb, None, None
 
 
@@ -194,7 +229,8 @@ def group_norm_mish(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, g
 
 
 def mish(x: torch.Tensor) -> torch.Tensor:
-    """Mish with the one-exp form of :func:`_mish_and_grad`; autograd differentiates it (small tensors)."""
+    """Mish as y (1 - 2 / ((1 + e^y)^2 + 1)), y clamped at 20 inside the exp so that autograd's
+    backward of this composite never meets inf (used on small tensors: time MLPs, heads)."""
     e = torch.exp(torch.clamp_max(x, 20.0))
     p = e + 1.0
     return x * (1.0 - 2.0 / (p * p + 1.0))
