@@ -55,6 +55,9 @@ class EvalConfig:
     episodes: int = 10
     n_envs: int = 5
     planner_episodes: int = 10  # planners are slow on a CPU: their own episode count
+    # None: the benchmark's 1000-step episodes. A shorter limit gives scores that are NOT
+    # comparable with ODRL's table; only the smoke preset uses one, to keep tests fast.
+    max_episode_steps: int | None = None
 
 
 @dataclass(frozen=True)
@@ -67,6 +70,8 @@ class PipelineConfig:
     synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)
     iql: IQLConfig = field(default_factory=IQLConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
+    # IQL's locomotion reward scaling: rewards x 1000 / (max - min episode return of the real data).
+    iql_reward_normalization: bool = True
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -128,7 +133,7 @@ def preset_config(preset: str, task: str, seed: int = 0) -> PipelineConfig:
         synthetic=SyntheticConfig(budget_transitions=600, batch_segments=64, unguided_segments=32,
                                   quality_transitions=50, seed=seed),
         iql=dataclasses.replace(IQLConfig(), max_steps=60, hidden_dim=32, seed=seed, **_iql_intervals(60)),
-        eval=EvalConfig(episodes=1, n_envs=1, planner_episodes=1),
+        eval=EvalConfig(episodes=1, n_envs=1, planner_episodes=1, max_episode_steps=25),
     )
 
 
@@ -356,6 +361,12 @@ class Pipeline:
             prior = TrajectoryPrior.load(artifact, self.device)
             print(f"[prior] reusing {cache_dir} (same robot, data and config)")
         else:
+            ckpt = os.path.join(cache_dir, "prior_ckpt.pt")
+            if os.path.exists(ckpt):
+                from cedge_agent.checkpoints import load_training_state
+
+                step = int(load_training_state(ckpt)["step"])
+                print(f"[prior] resuming from its checkpoint at step {step}/{self.config.cedge.prior.steps}")
             prior = train_prior(data, self.config.cedge, cache_dir, device=self.device, progress=self.progress)
         self._prior = prior
         return {"dir": artifact, "cache_key": key, "content_hash": prior.content_hash(), "data": hashes}, reused
@@ -408,7 +419,7 @@ class Pipeline:
                 "quality": metadata.get("quality")}, False
 
     def stage_iql(self) -> tuple[dict, bool]:
-        from cedge_agent.iql import train_iql
+        from cedge_agent.iql import episode_return_scale, train_iql
         from odrl_envs import datasets, make
 
         source, target = self.datasets()
@@ -423,7 +434,11 @@ class Pipeline:
         low, high = env.action_space.low, env.action_space.high
         env.close()
         eval_env = self.spec.task if self.config.iql.eval_every > 0 else None  # periodic evaluation, if asked for
-        train_iql(train_sets, self.path("iql"), self.config.iql, action_low=low, action_high=high, eval_env=eval_env,
+        iql_config = self.config.iql
+        if self.config.iql_reward_normalization:
+            # From whole episodes of real data, never from synthetic segments.
+            iql_config = dataclasses.replace(iql_config, reward_scale=episode_return_scale(_merge(source, target)))
+        train_iql(train_sets, self.path("iql"), iql_config, action_low=low, action_high=high, eval_env=eval_env,
                   task=self.spec.task, device=self.device, progress=self.progress, dataset_names=names)
         return {"agent": self.path("iql", "policy.zip"), "kind": "sb3"}, False
 
@@ -435,8 +450,10 @@ class Pipeline:
         agent = load_agent(out["agent"], device=self.device)
         ec = self.config.eval
         episodes = ec.planner_episodes if out["kind"] == "planner" else ec.episodes
-        result = evaluate(agent, self.spec.task, episodes=episodes, seeds=[self.spec.seed], n_envs=ec.n_envs)
-        result.extra = {"label": self.spec.label, "agent": out["agent"]}
+        env_kwargs = {"max_episode_steps": ec.max_episode_steps} if ec.max_episode_steps else None
+        result = evaluate(agent, self.spec.task, episodes=episodes, seeds=[self.spec.seed], n_envs=ec.n_envs,
+                          env_kwargs=env_kwargs)
+        result.extra = {"label": self.spec.label, "agent": out["agent"], "max_episode_steps": ec.max_episode_steps or 1000}
         json_path, csv_path = result.save(self.path("eval"))
         return {"results": json_path, "csv": csv_path, "mean_score": result.mean_score,
                 "mean_return": float(np.mean(result.returns))}, False

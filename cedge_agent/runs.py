@@ -26,7 +26,7 @@ RUN_FILE = "run.json"
 def atomic_write_json(path: str, obj: Any) -> None:
     tmp = f"{path}.{os.getpid()}.tmp"
     with open(tmp, "w", encoding="utf-8") as f:
-        json.dump(obj, f, indent=1, sort_keys=True)
+        json.dump(obj, f, indent=1)  # insertion order: stages stay in the order they ran
     os.replace(tmp, path)
 
 

@@ -1,0 +1,164 @@
+"""End-to-end runs of train.py / evaluate.py at the smoke preset."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, REPO)
+
+import evaluate as evaluate_cli  # noqa: E402
+import train as train_cli  # noqa: E402
+
+TASK = "HalfCheetah-gravity-0.5"
+
+
+@pytest.fixture(scope="module")
+def workspace(tmp_path_factory):
+    """A data store and a runs directory shared by this module's runs (data are built once)."""
+    root = tmp_path_factory.mktemp("pipeline")
+    old_env = os.environ.get("ODRL_DATA_DIR")
+    old_threads = torch.get_num_threads()
+    os.environ["ODRL_DATA_DIR"] = str(root / "data")
+    torch.set_num_threads(1)
+    yield root
+    torch.set_num_threads(old_threads)
+    if old_env is None:
+        os.environ.pop("ODRL_DATA_DIR", None)
+    else:
+        os.environ["ODRL_DATA_DIR"] = old_env
+
+
+def _train(workspace, method, *extra, task=TASK, run_name=None):
+    run_dir = workspace / "runs" / task / (run_name or method)
+    argv = ["--task", task, "--method", method, "--preset", "smoke", "--run-dir", str(run_dir),
+            "--prior-cache", str(workspace / "runs" / "priors"), *extra]
+    assert train_cli.main(argv) == 0
+    with open(run_dir / "run.json") as f:
+        return run_dir, json.load(f)
+
+
+@pytest.mark.parametrize("method", ["cedge-planner", "cedge-policy", "diffuser", "iql"])
+def test_every_method_trains_every_stage_and_evaluates(workspace, method):
+    run_dir, record = _train(workspace, method)
+    expected = {
+        "cedge-planner": ["data", "prior", "energies", "planner", "evaluate"],
+        "diffuser": ["data", "prior", "energies", "planner", "evaluate"],
+        "cedge-policy": ["data", "prior", "energies", "reward", "synthetic", "iql", "evaluate"],
+        "iql": ["data", "iql", "evaluate"],
+    }[method]
+    assert list(record["stages"]) == expected
+    assert all(s["status"] == "done" for s in record["stages"].values())
+    with open(run_dir / "eval" / "results.json") as f:
+        results = json.load(f)
+    assert results["task"] == TASK
+    scores = [s for seed in results["normalized_scores"] for s in seed]
+    assert scores and all(math.isfinite(s) for s in scores)
+    assert (run_dir / "config.json").exists()
+    if method == "cedge-policy":
+        quality = record["synthetic_quality"]
+        assert all(math.isfinite(v) for v in quality.values() if isinstance(v, float))
+    if method == "diffuser":
+        # Diffuser's prior is trained on source + target: a different cache entry than CEDGE's.
+        assert "source_target" in record["stages"]["prior"]["outputs"]["dir"]
+
+
+def test_rerun_skips_completed_stages(workspace, capsys):
+    run_dir, first = _train(workspace, "iql", run_name="iql-rerun")
+    capsys.readouterr()
+    _, second = _train(workspace, "iql", run_name="iql-rerun")
+    out = capsys.readouterr().out
+    assert out.count("done earlier, skipped") == len(first["stages"])
+    assert second["stages"] == first["stages"]
+
+
+def test_second_target_of_the_same_robot_reuses_the_prior(workspace):
+    _, first = _train(workspace, "cedge-planner", "--no-eval", run_name="planner-a")
+    _, second = _train(workspace, "cedge-planner", "--no-eval", task="HalfCheetah-friction-0.5", run_name="planner-b")
+    p1, p2 = first["stages"]["prior"], second["stages"]["prior"]
+    assert p2["reused"] is True
+    assert p2["outputs"]["dir"] == p1["outputs"]["dir"]
+    assert p2["outputs"]["content_hash"] == p1["outputs"]["content_hash"]
+    # the energies are per target: trained anew, against the same prior
+    assert second["stages"]["energies"]["reused"] is False
+
+
+def test_killed_run_resumes_the_interrupted_stage(workspace, tmp_path):
+    sets = ["cedge.prior.steps=600", "cedge.prior.ckpt_every=10", "cedge.prior.log_every=10"]
+    args = [sys.executable, os.path.join(REPO, "train.py"), "--task", TASK, "--method", "cedge-planner",
+            "--preset", "smoke", "--threads", "1", "--no-eval", "--run-dir", str(tmp_path / "run"),
+            "--prior-cache", str(tmp_path / "priors"), "--set", *sets]
+    env = {**os.environ, "ODRL_DATA_DIR": os.environ["ODRL_DATA_DIR"]}
+    proc = subprocess.Popen(args, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 240
+        ckpts = []
+        while time.time() < deadline and proc.poll() is None:
+            ckpts = [os.path.join(r, f) for r, _, fs in os.walk(tmp_path / "priors") for f in fs if f == "prior_ckpt.pt"]
+            if ckpts:
+                time.sleep(0.5)
+                break
+            time.sleep(0.1)
+        assert ckpts, "the prior never wrote a checkpoint"
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    with open(tmp_path / "run" / "run.json") as f:
+        assert json.load(f)["stages"]["prior"]["status"] == "running"
+    rerun = subprocess.run(args, env=env, capture_output=True, text=True, timeout=600)
+    assert rerun.returncode == 0, rerun.stderr[-2000:]
+    assert "[prior] resuming from its checkpoint at step" in rerun.stdout
+    step = int(rerun.stdout.split("[prior] resuming from its checkpoint at step")[1].split("/")[0])
+    assert 0 < step < 600
+    with open(tmp_path / "run" / "run.json") as f:
+        record = json.load(f)
+    assert all(s["status"] == "done" for s in record["stages"].values())
+
+
+def test_evaluate_cli_and_report(workspace, capsys):
+    run_dir = workspace / "runs" / TASK / "iql"
+    if not (run_dir / "run.json").exists():
+        _train(workspace, "iql")
+    out_dir = workspace / "reeval"
+    assert evaluate_cli.main(["--run", str(run_dir), "--episodes", "1", "--seeds", "0", "1", "--n-envs", "1",
+                              "--out", str(out_dir)]) == 0
+    with open(out_dir / "results.json") as f:
+        results = json.load(f)
+    assert results["seeds"] == [0, 1] and len(results["returns"]) == 2
+    assert evaluate_cli.main(["report", str(workspace / "runs"), "--out", str(workspace / "report")]) == 0
+    md = open(workspace / "report" / "report.md").read()
+    assert f"| {TASK} |" in md and "iql[source+target]" in md
+    assert (workspace / "report" / "report.png").stat().st_size > 1000
+
+
+def test_bad_input_fails_clearly_and_overwrites_nothing(workspace, capsys):
+    assert train_cli.main(["--task", "HalfCheetah-gravity-0.7", "--method", "iql", "--preset", "smoke"]) == 2
+    assert "HalfCheetah-gravity-0.5" in capsys.readouterr().err  # names close valid ids
+    run_dir = workspace / "runs" / TASK / "iql-guarded"
+    _train(workspace, "iql", run_name="iql-guarded")
+    before = (run_dir / "run.json").read_bytes()
+    code = train_cli.main(["--task", TASK, "--method", "iql", "--preset", "smoke", "--run-dir", str(run_dir),
+                           "--set", "iql.max_steps=61"])
+    assert code == 2 and "holds another run" in capsys.readouterr().err
+    assert (run_dir / "run.json").read_bytes() == before
+    if not torch.cuda.is_available():
+        code = train_cli.main(["--task", TASK, "--method", "iql", "--preset", "smoke", "--device", "cuda",
+                               "--run-dir", str(workspace / "cuda-run")])
+        assert code == 2 and "CUDA is not available" in capsys.readouterr().err
+        assert not (workspace / "cuda-run").exists()
+    with pytest.raises(SystemExit):
+        train_cli.main(["--task", TASK, "--method", "nope"])
+    code = train_cli.main(["--task", TASK, "--method", "iql", "--preset", "smoke", "--set", "iql.nonexistent=1",
+                           "--run-dir", str(workspace / "bad-override")])
+    assert code == 2 and "has no field 'nonexistent'" in capsys.readouterr().err
