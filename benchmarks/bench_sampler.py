@@ -3,6 +3,7 @@ machine's measured matmul throughput.
 
     python benchmarks/bench_sampler.py                # H=4 and H=32, 1/10 envs, float32/bfloat16
     python benchmarks/bench_sampler.py --threads 2 --robots HalfCheetah
+    python benchmarks/bench_sampler.py --preset cpu    # the cpu preset's narrower return energy
 
 Networks are the paper-size architectures with random weights (timing does not depend on the
 weights); every decision is 64 candidates x 20 denoising steps with all three energies guiding.
@@ -37,8 +38,8 @@ def matmul_gflops(dtype: torch.dtype, n: int = 1024, reps: int = 10) -> float:
     return 2 * n**3 * reps / (time.perf_counter() - t) / 1e9
 
 
-def build(robot: str, dtype: str) -> CEDGEPlanner:
-    cfg = make_config("paper", robot)
+def build(robot: str, dtype: str, preset: str = "paper") -> CEDGEPlanner:
+    cfg = make_config(preset, robot)
     od, ad = DIMS[robot]
     torch.manual_seed(0)
     prior = TrajectoryPrior(cfg.prior, od, ad, GaussianNormalizer(torch.zeros(od), torch.ones(od)))
@@ -53,16 +54,17 @@ def main() -> None:
     ap.add_argument("--dtypes", nargs="+", default=["float32", "bfloat16"])
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--reps", type=int, default=2)
+    ap.add_argument("--preset", default="paper", help="architecture preset (paper; cpu has a narrower return net)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     peak = {"float32": matmul_gflops(torch.float32), "bfloat16": matmul_gflops(torch.bfloat16)}
-    print(f"threads={args.threads}; measured 1024^3 matmul: float32 {peak['float32']:.1f} GFLOP/s, "
+    print(f"preset={args.preset} threads={args.threads}; measured 1024^3 matmul: float32 {peak['float32']:.1f} GFLOP/s, "
           f"bfloat16 {peak['bfloat16']:.1f} GFLOP/s")
     print(f"{'robot':12s} {'H':>3s} {'envs':>4s} {'dtype':9s} {'latency_s':>9s} {'env-dec/s':>9s} "
           f"{'samples/s':>9s} {'denoiser GFLOP/s':>16s} {'% of matmul':>11s} {'denoiser share':>14s}")
     for robot in args.robots:
         for dtype in args.dtypes:
-            p = build(robot, dtype)
+            p = build(robot, dtype, args.preset)
             H, C = p.prior.horizon, p.prior.transition_dim
             for n_env in args.envs:
                 obs = np.random.default_rng(0).normal(size=(n_env, DIMS[robot][0])).astype(np.float32)

@@ -57,7 +57,11 @@ class PriorConfig:
 
     def channels(self) -> tuple[int, ...]:
         """Compounded channel widths, e.g. (32, 128, 256)."""
-        out, c = [], self.base_channels
+        return self.channels_from(self.base_channels)
+
+    def channels_from(self, base: int) -> tuple[int, ...]:
+        """Compounded widths of the prior's multipliers from another base width."""
+        out, c = [], int(base)
         for m in self.dim_mults:
             c *= m
             out.append(c)
@@ -70,6 +74,10 @@ class EnergyConfig:
 
     hidden: int = 256  # domain classifiers and behaviour policy (two hidden layers)
     return_kernel_size: int = 3  # half U-Net for the return energy
+    # Base width of the return energy's half U-Net; None = the prior's base_channels (the paper:
+    # "a half U-Net" of the prior's widths). The prior's multipliers are kept either way, so 16
+    # gives 16/64/128 for HalfCheetah. Its gradient is the costliest term of a guided step.
+    return_base_channels: int | None = None
     gamma: float = 0.99
     # "segment": sum_{t<H} gamma^t r_t (the spec); "rtg": discounted return-to-go from the
     # segment's first step to the end of its episode (longer-sighted, noisier target).
@@ -134,7 +142,12 @@ class CEDGEConfig:
     seed: int = 0
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        d = dataclasses.asdict(self)
+        # fields added later are left out at their "as before" default, so the JSON (and the
+        # training-resume identity built from it) of an existing config does not change
+        if d["energy"].get("return_base_channels") is None:
+            d["energy"].pop("return_base_channels", None)
+        return d
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), sort_keys=True)
@@ -183,6 +196,10 @@ def make_config(preset: str = "paper", robot: str = "HalfCheetah", seed: int = 0
         # 0.059 s per energy step (HalfCheetah, batch 64): 8k + 6k steps ~ 20 min in total.
         prior = dataclasses.replace(prior, steps=8_000, ema_decay=0.999, log_every=50, ckpt_every=1_000)
         energy = dataclasses.replace(energy, steps=6_000, lr=1e-3, log_every=50, ckpt_every=1_000)
+        # Half-width return network (16/64/128 for H=4). Measured on the loaded 2-core box, 1 thread:
+        # its gradient at 640 samples drops 70 -> 32 ms (fp32), 49 -> 32 ms (bf16); it ranks the 64
+        # candidates and guides, the prior (full width) still generates. The paper preset keeps 32.
+        energy = dataclasses.replace(energy, return_base_channels=16)
         guidance = dataclasses.replace(guidance, dtype="bfloat16")
     elif preset == "smoke":
         prior = dataclasses.replace(

@@ -112,14 +112,21 @@ class EnergySet(nn.Module):
         self.prior_hash, self.source_hash, self.target_hash = prior.content_hash(), source_hash, target_hash
         self.task, self.steps_trained = task, int(steps_trained)
         self.domain = DomainEnergy(self.obs_dim, self.act_dim, config.hidden)
-        self.ret = ReturnEnergy(pc.horizon, prior.transition_dim, pc.channels(), pc.time_emb_dim,
+        rb = pc.base_channels if config.return_base_channels is None else config.return_base_channels
+        if rb < 1 or any(ch % pc.n_groups for ch in pc.channels_from(rb)):
+            raise ValueError(f"energy.return_base_channels={rb}: widths {pc.channels_from(rb)} must be positive "
+                             f"multiples of the GroupNorm groups {pc.n_groups}; pick a multiple of {pc.n_groups}")
+        self.ret = ReturnEnergy(pc.horizon, prior.transition_dim, pc.channels_from(rb), pc.time_emb_dim,
                                 config.return_kernel_size, pc.n_groups, pc.n_timesteps)
         self.policy = PolicyEnergy(self.obs_dim, self.act_dim, config.hidden, config.policy_min_log_std,
                                    config.policy_max_log_std)
         self._prior_cfg = dataclasses.asdict(pc)
 
     def metadata(self) -> dict:
-        return {"kind": "cedge-energies", "config": dataclasses.asdict(self.config), "prior_hash": self.prior_hash,
+        cfg = dataclasses.asdict(self.config)
+        if cfg.get("return_base_channels") is None:  # default: omitted, so older artifacts' hashes still match
+            cfg.pop("return_base_channels")
+        return {"kind": "cedge-energies", "config": cfg, "prior_hash": self.prior_hash,
                 "prior_config": self._prior_cfg, "obs_dim": self.obs_dim, "act_dim": self.act_dim,
                 "source_hash": self.source_hash, "target_hash": self.target_hash, "task": self.task,
                 "steps_trained": self.steps_trained}

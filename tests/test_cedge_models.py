@@ -165,3 +165,51 @@ def test_fast_mish_equals_torch_mish_without_overflow():
     y = mish(x)
     assert torch.isfinite(y).all()
     torch.testing.assert_close(y, F.mish(x), rtol=1e-5, atol=2e-6)
+
+
+def test_conv_matrix_cache_follows_weight_updates():
+    # frozen weights reuse a cached matmul matrix; an in-place update or load_state_dict must be seen
+    conv = TemporalConv(6, 7, 5).requires_grad_(False)
+    x = torch.randn(3, 4, 6)
+    ref = lambda: F.conv1d(x.transpose(1, 2), conv.weight, conv.bias, padding=2).transpose(1, 2)  # noqa: E731
+    with torch.no_grad():
+        torch.testing.assert_close(conv(x), ref())
+        conv.weight.mul_(-2.0)
+        torch.testing.assert_close(conv(x), ref())
+        other = TemporalConv(6, 7, 5)
+        conv.load_state_dict(other.state_dict())
+        torch.testing.assert_close(conv(x), ref())
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            yb = conv(x)
+    assert yb.dtype == torch.bfloat16
+    torch.testing.assert_close(yb.float(), ref(), rtol=0.05, atol=0.05)
+
+
+def test_narrower_return_energy_round_trips_and_bad_width_is_refused(tmp_path):
+    cfg = make_config("cpu", "HalfCheetah")
+    assert cfg.energy.return_base_channels == 16 and make_config("paper").energy.return_base_channels is None
+    prior = TrajectoryPrior(cfg.prior, 17, 6, GaussianNormalizer(torch.zeros(17), torch.ones(17)))
+    es = EnergySet(cfg.energy, prior)
+    widths = [blk[0].block1.conv.out_channels for blk in es.ret.net.blocks]
+    assert widths == [16, 64, 128]
+    paper = EnergySet(make_config("paper").energy, prior)
+    assert [blk[0].block1.conv.out_channels for blk in paper.ret.net.blocks] == [32, 128, 256]
+    es.save(str(tmp_path / "e"))
+    back = EnergySet.load(str(tmp_path / "e"), prior)
+    x = torch.randn(4, 4, 23)
+    with torch.no_grad():
+        torch.testing.assert_close(back.ret(x, torch.full((1,), 3.0)), es.ret(x, torch.full((1,), 3.0)))
+    with pytest.raises(ValueError, match="return_base_channels=12"):
+        EnergySet(dataclasses.replace(cfg.energy, return_base_channels=12), prior)
+
+
+def test_default_return_width_leaves_the_config_json_and_energy_metadata_unchanged():
+    # artifacts and resumable checkpoints written before return_base_channels existed must still
+    # hash/resume: the field is absent from the JSON at its default and present when set
+    cfg = make_config("paper")
+    assert "return_base_channels" not in cfg.to_dict()["energy"]
+    assert make_config("cpu").to_dict()["energy"]["return_base_channels"] == 16
+    from cedge_agent.config import CEDGEConfig
+    assert CEDGEConfig.from_dict(make_config("cpu").to_dict()) == make_config("cpu")
+    prior = TrajectoryPrior(cfg.prior, 17, 6, GaussianNormalizer(torch.zeros(17), torch.ones(17)))
+    assert "return_base_channels" not in EnergySet(cfg.energy, prior).metadata()["config"]
