@@ -18,7 +18,11 @@ import sys
 
 
 def _evaluate(args) -> int:
+    import torch
+
     from cedge_agent.pipeline import check_device, load_agent
+
+    torch.set_num_threads(args.threads)
     from odrl_envs.evaluation import evaluate
 
     device = check_device(args.device)
@@ -80,6 +84,7 @@ def main(argv=None) -> int:
         p.add_argument("--n-envs", type=int, default=5, help="vectorized envs")
         p.add_argument("--stochastic", action="store_true", help="sample actions instead of deterministic ones")
         p.add_argument("--device", default="cpu")
+        p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
         p.add_argument("--out", default=None, help="results directory (default RUN/eval or next to the model)")
         args = p.parse_args(argv)
         handler = _evaluate

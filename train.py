@@ -34,7 +34,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--prior-cache", default=os.path.join("runs", "priors"), help="shared per-robot priors")
     p.add_argument("--set", nargs="*", default=[], metavar="SECTION.FIELD=VALUE", help="config overrides")
     p.add_argument("--no-eval", action="store_true", help="stop after training (evaluate later with evaluate.py)")
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: all cores)")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch CPU threads (default 1: these small networks ran several times slower with 2 "
+                        "threads on a 2-core machine that had other work)")
     p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
     p.add_argument("--quickstart", action="store_true",
                    help="the main job: HalfCheetah-gravity-0.5, CEDGE-Planner and CEDGE-Policy, quickstart preset")
