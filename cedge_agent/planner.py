@@ -73,6 +73,10 @@ class CEDGEPlanner:
         self.seed = int(seed)
         self.generator.manual_seed(self.seed)
 
+    def set_random_seed(self, seed: int) -> None:
+        """SB3's name for :meth:`set_seed` (``odrl_envs.evaluation.evaluate`` seeds agents through it)."""
+        self.set_seed(seed)
+
     @torch.no_grad()
     def plan(self, obs: torch.Tensor, generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Env-scale observations (B, obs_dim) -> (first actions (B, act_dim) clipped, best normalized

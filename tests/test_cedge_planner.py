@@ -91,3 +91,17 @@ def test_works_with_sb3_evaluate_policy_and_vec_envs(planner):
     mean, std = evaluate_policy(p, venv, n_eval_episodes=2, deterministic=True)
     assert np.isfinite(mean) and np.isfinite(std)
     venv.close()
+
+
+def test_evaluation_reseeds_the_planner_per_seed(planner):
+    # odrl_envs.evaluation.evaluate seeds an agent through SB3's set_random_seed; a stochastic
+    # planner's result for seed s must not depend on which seeds were evaluated before it.
+    from odrl_envs.evaluation import evaluate
+
+    p, _, _ = planner
+    kw = dict(episodes=1, n_envs=1, deterministic=False, env_kwargs={"max_episode_steps": 3})
+    alone = evaluate(p, "HalfCheetah-source", seeds=[1], **kw)
+    p.set_seed(99); p.predict(np.zeros(17))  # advance the planner's generator
+    after = evaluate(p, "HalfCheetah-source", seeds=[0, 1], **kw)
+    assert after.returns[1] == alone.returns[0]
+    assert p.seed == 1
