@@ -132,3 +132,16 @@ def test_missing_key_and_wrong_width_in_a_real_layout_file(tmp_path):
     write_h5(path2, observations=obs, next_observations=nxt, actions=act, rewards=rew, terminals=term, timeouts=tout)
     with pytest.raises(DatasetError, match=r"'observations' has width 11; task 'Walker2d-source' expects 17"):
         read_d4rl(str(path2))
+
+
+def test_read_any_with_a_task_keeps_a_d4rl_file_a_source_file(tmp_path):
+    # the data store calls read_any(path, task=...); a D4RL file must not come back as ODRL target data
+    obs, nxt, act, rew, term, tout = chain_episodes([5, 7], 17, 6, [False, True])
+    path = tmp_path / "halfcheetah-medium-v2.hdf5"
+    write_h5(path, observations=obs, next_observations=nxt, actions=act, rewards=rew, terminals=term, timeouts=tout)
+    ds = read_any(str(path), task="HalfCheetah-source")
+    assert ds.metadata["kind"] == "source" and ds.metadata["origin"] == "d4rl"
+    other = tmp_path / "my_data.hdf5"
+    write_h5(other, observations=obs, next_observations=nxt, actions=act, rewards=rew, terminals=term, timeouts=tout)
+    ds = read_any(str(other), task="HalfCheetah-gravity-0.5")
+    assert ds.metadata["kind"] == "target" and ds.metadata["origin"] == "external"

@@ -270,16 +270,20 @@ def read_any(path: str, task: str | None = None) -> Dataset:
         raise DatasetError(f"{path}: cannot be read as hdf5 ({exc}); the file is truncated or corrupt") from None
     if ours:
         return read_dataset(path, task=task)
+    # Dispatch on the file name (read_odrl with an explicit task accepts any name, so trying it
+    # first would label a D4RL source file as ODRL target data).
     try:
+        parse_odrl_filename(path)
+    except ValueError:
+        pass
+    else:
         return read_odrl(path, task=task)
-    except ValueError as exc:
-        if isinstance(exc, DatasetError):
-            raise
     try:
+        d4rl_task(path)
+    except ValueError:
+        pass
+    else:
         return read_d4rl(path, task=task)
-    except ValueError as exc:
-        if isinstance(exc, DatasetError):
-            raise
     if task is None:
         raise DatasetError(
             f"{path}: neither a file of this package nor named like a D4RL/ODRL file; pass task= to read it "
