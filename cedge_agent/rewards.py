@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import hashlib
 import json
 import os
 from collections.abc import Mapping, Sequence
@@ -148,6 +149,16 @@ def _stack(datasets: Sequence[Mapping[str, np.ndarray]]) -> tuple[np.ndarray, ..
     return obs, act, nxt, rew[:, 0]
 
 
+def _data_sha256(*arrays: np.ndarray) -> str:
+    """sha256 over the stacked training arrays (so a resume against other data is refused)."""
+    h = hashlib.sha256()
+    for a in arrays:
+        a = np.ascontiguousarray(a)
+        h.update(f"{a.dtype.str}|{a.shape}|".encode())
+        h.update(memoryview(a).cast("B"))
+    return h.hexdigest()
+
+
 def train_reward_model(
     datasets: Sequence[Mapping[str, np.ndarray]],
     config: RewardConfig = RewardConfig(),
@@ -167,6 +178,7 @@ def train_reward_model(
 
     obs, act, nxt, rew = _stack(datasets)
     n = len(obs)
+    data_sha = _data_sha256(obs, act, nxt, rew)
     rng = np.random.default_rng(config.seed)
     perm = rng.permutation(n)
     n_hold = int(round(config.holdout_fraction * n)) if n >= 50 else 0
@@ -193,8 +205,10 @@ def train_reward_model(
         run.mkdir(parents=True, exist_ok=True)
         if resume and ckpt.exists():
             state = torch.load(ckpt, map_location="cpu", weights_only=True)
-            if state.get("config") != json.dumps(dataclasses.asdict(config)) or state.get("n") != n:
-                raise ValueError(f"{ckpt} was written for another config or data size; use a fresh run_dir or resume=False")
+            # checkpoints written before data hashes were recorded are checked by size only
+            other_data = state.get("n") != n or state.get("data_sha256", data_sha) != data_sha
+            if state.get("config") != json.dumps(dataclasses.asdict(config)) or other_data:
+                raise ValueError(f"{ckpt} was written for another config or other data; use a fresh run_dir or resume=False")
             model.load_state_dict(state["model"])
             optimizer.load_state_dict(state["optimizer"])
             generator.set_state(state["generator"])
@@ -230,7 +244,7 @@ def train_reward_model(
             running, count = 0.0, 0
         if run is not None and (step % config.checkpoint_every == 0 or step == config.steps):
             tmp = ckpt.with_name(f".{ckpt.name}.tmp{os.getpid()}")
-            torch.save({"config": json.dumps(dataclasses.asdict(config)), "n": n, "step": step,
+            torch.save({"config": json.dumps(dataclasses.asdict(config)), "n": n, "data_sha256": data_sha, "step": step,
                         "model": model.state_dict(), "optimizer": optimizer.state_dict(),
                         "generator": generator.get_state()}, tmp)
             os.replace(tmp, ckpt)

@@ -75,3 +75,12 @@ def test_bad_input_named():
     m = RewardModel(5, 2)
     with pytest.raises(ValueError, match="expected obs"):
         m.predict(np.zeros((3, 4)), np.zeros((3, 2)), np.zeros((3, 4)))
+
+
+def test_resume_refuses_other_data_of_the_same_size(tmp_path):
+    # a finished run's checkpoint must not be reused for other transitions that merely have the same count
+    cfg = RewardConfig(hidden_dim=16, steps=10, checkpoint_every=10, log_every=10)
+    train_reward_model([transitions(200, 0)], cfg, tmp_path, progress=False)
+    with pytest.raises(ValueError, match="other data"):
+        train_reward_model([transitions(200, 1)], cfg, tmp_path, progress=False)
+    train_reward_model([transitions(200, 0)], cfg, tmp_path, progress=False)  # same data still resumes
