@@ -384,7 +384,7 @@ class IQL:
         """obs (obs_dim,) or (B, obs_dim) -> actions (act_dim,) or (B, act_dim), env scale, float32."""
         obs = np.asarray(observations, np.float32)
         single = obs.ndim == 1
-        if obs.shape[-1] != self.obs_dim or obs.ndim not in (1, 2):
+        if obs.ndim not in (1, 2) or obs.shape[-1] != self.obs_dim:  # ndim first: a scalar has no shape[-1]
             raise ValueError(
                 f"IQL.predict: observation shape {obs.shape} does not match the policy's "
                 f"(obs_dim={self.obs_dim},) or (n_envs, {self.obs_dim})"

@@ -139,6 +139,8 @@ def test_bad_input_is_named():
     learner = IQL(3, 1, SMALL)
     with pytest.raises(ValueError, match="observation shape"):
         learner.predict(np.zeros(4, np.float32))
+    with pytest.raises(ValueError, match="observation shape"):
+        learner.predict(np.float32(0.0))  # a scalar observation: a clear error, not an IndexError
 
 
 def test_periodic_evaluation_in_the_target_world(tmp_path):
