@@ -63,7 +63,8 @@ class DomainEnergy(nn.Module):
 
     def loss(self, src: tuple[torch.Tensor, ...], trg: tuple[torch.Tensor, ...]) -> torch.Tensor:
         s = torch.cat([src[0], trg[0]]), torch.cat([src[1], trg[1]]), torch.cat([src[2], trg[2]])
-        y = torch.cat([torch.zeros(len(src[0])), torch.ones(len(trg[0]))]).to(s[0].device)
+        dev = s[0].device  # labels made on the device: no host-to-device copy per step
+        y = torch.cat([torch.zeros(len(src[0]), device=dev), torch.ones(len(trg[0]), device=dev)])
         z_sas, z_sa = self.logits(*s)
         return F.binary_cross_entropy_with_logits(z_sas, y) + F.binary_cross_entropy_with_logits(z_sa, y)
 

@@ -16,6 +16,7 @@ interrupted stage resumes from its own checkpoints.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
@@ -347,8 +348,6 @@ class Pipeline:
         return out, False
 
     def stage_prior(self) -> tuple[dict, bool]:
-        from cedge_agent.diffusion import TrajectoryPrior, train_prior
-
         source, target = self.datasets()
         with_target = self.spec.method == "diffuser"
         data = _merge(source, target) if with_target else source
@@ -356,6 +355,13 @@ class Pipeline:
         key = prior_key(self.config, self.robot, hashes)
         cache_dir = os.path.join(self.prior_cache, f"{self.robot}-{'source_target' if with_target else 'source'}-{key}")
         artifact = os.path.join(cache_dir, "prior")
+        os.makedirs(cache_dir, exist_ok=True)
+        with _exclusive(os.path.join(cache_dir, ".lock")):  # one trainer per cached prior
+            return self._prior_locked(data, cache_dir, artifact, key, hashes)
+
+    def _prior_locked(self, data, cache_dir: str, artifact: str, key: str, hashes: list[str]) -> tuple[dict, bool]:
+        from cedge_agent.diffusion import TrajectoryPrior, train_prior
+
         reused = os.path.exists(os.path.join(artifact, "prior.json"))  # written last, atomically
         if reused:
             prior = TrajectoryPrior.load(artifact, self.device)
@@ -474,6 +480,19 @@ class Pipeline:
                 continue
             self.run.stage(name, getattr(self, f"stage_{name}"))
         return self.run.record
+
+
+@contextlib.contextmanager
+def _exclusive(lock_path: str):
+    """An exclusive advisory lock: a second run of the same prior waits, then reuses it."""
+    import fcntl
+
+    with open(lock_path, "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 def load_agent(path: str, device: str = "cpu"):
