@@ -14,6 +14,7 @@ from dataclasses import asdict, dataclass, field
 
 import gymnasium
 import numpy as np
+from tqdm.auto import tqdm
 
 import odrl_envs  # noqa: F401  (registers the worlds)
 from odrl_envs.scores import normalized_score
@@ -96,6 +97,7 @@ def evaluate(
     n_envs: int = 5,
     deterministic: bool = True,
     env_kwargs: dict | None = None,
+    progress: bool = True,
 ) -> EvaluationResult:
     """Run `episodes` full episodes per seed with SB3's `evaluate_policy` over a vectorized env.
 
@@ -116,9 +118,18 @@ def evaluate(
         if hasattr(agent, "set_random_seed"):
             agent.set_random_seed(int(seed))
         vec = make_vec_env(task_id, n_envs, int(seed), env_kwargs)
+        bar = tqdm(desc=f"evaluate {task_id} seed {seed}", unit="env-step", disable=not progress)
+
+        def count_step(_locals, _globals, bar=bar):  # called once per env per vector step
+            bar.update(1)
+            if _locals.get("done"):
+                bar.set_postfix(episodes=int(sum(_locals["episode_counts"])) + 1)
+
         returns, lengths = evaluate_policy(
-            agent, vec, n_eval_episodes=episodes, deterministic=deterministic, return_episode_rewards=True
+            agent, vec, n_eval_episodes=episodes, deterministic=deterministic, return_episode_rewards=True,
+            callback=count_step,
         )
+        bar.close()
         vec.close()
         all_returns.append([float(r) for r in returns])
         all_lengths.append([int(n) for n in lengths])
