@@ -36,7 +36,7 @@ def find_results(runs_dir: str) -> list[dict]:
             {
                 "run_dir": run_dir,
                 "task": results["task"],
-                "method": record.get("label") or results.get("extra", {}).get("label") or os.path.basename(run_dir),
+                "method": _method_name(record, results, run_dir),
                 "seed_mean_scores": results["seed_mean_scores"],
                 "seed_mean_returns": results["seed_mean_returns"],
                 "stages": record.get("stages", {}),
@@ -44,6 +44,13 @@ def find_results(runs_dir: str) -> list[dict]:
             }
         )
     return sorted(found, key=lambda r: (r["task"], r["method"], r["run_dir"]))
+
+
+def _method_name(record: dict, results: dict, run_dir: str) -> str:
+    """The method label, with the preset when the run says it: runs of different budgets never pool."""
+    label = record.get("label") or results.get("extra", {}).get("label") or os.path.basename(run_dir)
+    preset = record.get("spec", {}).get("preset")
+    return f"{label} ({preset})" if preset else label
 
 
 def aggregate(results: list[dict]) -> dict[tuple[str, str], dict]:

@@ -50,7 +50,7 @@ def test_evaluate_rejects_bad_counts():
         evaluate(ConstantAgent(np.zeros(6)), "HalfCheetah-source", episodes=0)
 
 
-def _fake_run(root, name, task, label, scores_per_seed):
+def _fake_run(root, name, task, label, scores_per_seed, preset="cpu"):
     run_dir = os.path.join(root, name)
     res = EvaluationResult(
         task=task,
@@ -64,7 +64,7 @@ def _fake_run(root, name, task, label, scores_per_seed):
     )
     res.save(os.path.join(run_dir, "eval"))
     with open(os.path.join(run_dir, "run.json"), "w") as f:
-        json.dump({"label": label, "stages": {"prior": {"wall_time_s": 12.0}}}, f)
+        json.dump({"label": label, "spec": {"preset": preset}, "stages": {"prior": {"wall_time_s": 12.0}}}, f)
     return run_dir
 
 
@@ -73,11 +73,13 @@ def test_report_aggregates_mean_and_std_over_seeds(tmp_path):
     _fake_run(root, "a", "HalfCheetah-gravity-0.5", "cedge-planner", [[10.0, 20.0]])  # seed mean 15
     _fake_run(root, "b", "HalfCheetah-gravity-0.5", "cedge-planner", [[25.0, 25.0]])  # seed mean 25
     _fake_run(root, "c", "HalfCheetah-gravity-0.5", "iql", [[5.0]])
+    _fake_run(root, "d", "HalfCheetah-gravity-0.5", "cedge-planner", [[90.0]], preset="smoke")  # never pooled with cpu
     table = aggregate(find_results(root))
-    cell = table[("HalfCheetah-gravity-0.5", "cedge-planner")]
+    cell = table[("HalfCheetah-gravity-0.5", "cedge-planner (cpu)")]
     assert cell["mean"] == pytest.approx(20.0) and cell["std"] == pytest.approx(5.0) and cell["n_seeds"] == 2
     md = markdown_table(table)
-    assert "| HalfCheetah-gravity-0.5 | 20.0 ± 5.0 (n=2) | 5.0 ± 0.0 (n=1) |" in md
+    assert table[("HalfCheetah-gravity-0.5", "cedge-planner (smoke)")]["mean"] == pytest.approx(90.0)
+    assert "| HalfCheetah-gravity-0.5 | 20.0 ± 5.0 (n=2) | 90.0 ± 0.0 (n=1) | 5.0 ± 0.0 (n=1) |" in md
     md_path, png_path = build_report(root)
     assert os.path.getsize(png_path) > 1000
     assert "20.0 ± 5.0" in open(md_path).read()

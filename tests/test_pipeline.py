@@ -138,7 +138,7 @@ def test_evaluate_cli_and_report(workspace, capsys):
     assert results["seeds"] == [0, 1] and len(results["returns"]) == 2
     assert evaluate_cli.main(["report", str(workspace / "runs"), "--out", str(workspace / "report")]) == 0
     md = open(workspace / "report" / "report.md").read()
-    assert f"| {TASK} |" in md and "iql[source+target]" in md
+    assert f"| {TASK} |" in md and "iql[source+target] (smoke)" in md
     assert (workspace / "report" / "report.png").stat().st_size > 1000
 
 
