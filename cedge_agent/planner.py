@@ -43,7 +43,14 @@ class CEDGEPlanner:
 
     def __init__(self, prior: TrajectoryPrior, energies: EnergySet | None = None,
                  guidance: GuidanceConfig | None = None, action_space: spaces.Box | None = None,
-                 seed: int = 0) -> None:
+                 seed: int = 0, replan_every: int = 1) -> None:
+        if not 1 <= int(replan_every) <= prior.horizon:
+            raise ValueError(f"replan_every must be in [1, horizon={prior.horizon}], got {replan_every}")
+        # Receding horizon: plan, execute the first `replan_every` actions of the chosen segment,
+        # plan again (1 = replan at every step, as in the paper). Any episode start replans.
+        self.replan_every = int(replan_every)
+        self._plan_actions: torch.Tensor | None = None
+        self._plan_age = 0
         self.prior = prior.eval()
         self.energies = energies.eval() if energies is not None else None
         self.guidance = guidance or GuidanceConfig()
@@ -72,6 +79,7 @@ class CEDGEPlanner:
     def set_seed(self, seed: int) -> None:
         self.seed = int(seed)
         self.generator.manual_seed(self.seed)
+        self._plan_actions = None
 
     def set_random_seed(self, seed: int) -> None:
         """SB3's name for :meth:`set_seed` (``odrl_envs.evaluation.evaluate`` seeds agents through it)."""
@@ -113,9 +121,28 @@ class CEDGEPlanner:
         if deterministic:
             gen = torch.Generator(device=self.device)
             gen.manual_seed((self.seed * 1_000_003 + zlib.crc32(obs.tobytes())) % (2**63))
-        act, _ = self.plan(torch.from_numpy(obs), gen)
+        if self.replan_every == 1:
+            act, _ = self.plan(torch.from_numpy(obs), gen)
+        else:
+            act = self._next_planned_action(obs, episode_start, gen)
         act = act.cpu().numpy().astype(self.action_space.dtype, copy=False)
         return (act[0] if single else act), state
+
+    def _next_planned_action(self, obs: np.ndarray, episode_start: np.ndarray | None,
+                             gen: torch.Generator | None) -> torch.Tensor:
+        """The next action of the current plan of every env; all envs replan together when the plan
+        is used up, the batch size changes or any env starts a new episode."""
+        stale = (self._plan_actions is None or self._plan_actions.shape[0] != obs.shape[0]
+                 or self._plan_age >= self.replan_every
+                 or (episode_start is not None and bool(np.any(episode_start))))
+        if stale:
+            _, chosen = self.plan(torch.from_numpy(obs), gen)
+            acts = chosen[:, : self.replan_every, self.prior.obs_dim :]
+            self._plan_actions = torch.maximum(torch.minimum(acts, self._high), self._low)
+            self._plan_age = 0
+        act = self._plan_actions[:, self._plan_age]
+        self._plan_age += 1
+        return act
 
     # ------------------------------------------------------------------ persistence
     def save(self, path: str) -> None:
@@ -125,6 +152,7 @@ class CEDGEPlanner:
         e_hash = self.energies.save(os.path.join(path, "energies")) if self.energies is not None else None
         save_json(os.path.join(path, PLANNER_JSON), {
             "kind": "cedge-planner", "guidance": dataclasses.asdict(self.guidance), "seed": self.seed,
+            "replan_every": self.replan_every,
             "prior_hash": prior_hash, "energies_hash": e_hash, "obs_dim": self.prior.obs_dim,
             "act_dim": self.prior.act_dim,
             "action_low": self.action_space.low.tolist(), "action_high": self.action_space.high.tolist(),
@@ -155,4 +183,4 @@ class CEDGEPlanner:
             energies = EnergySet.load(os.path.join(path, "energies"), prior, device)
         g = guidance or GuidanceConfig(**meta["guidance"])
         space = spaces.Box(np.asarray(meta["action_low"], np.float32), np.asarray(meta["action_high"], np.float32))
-        return cls(prior, energies, g, space, meta["seed"])
+        return cls(prior, energies, g, space, meta["seed"], replan_every=int(meta.get("replan_every", 1)))

@@ -105,3 +105,32 @@ def test_evaluation_reseeds_the_planner_per_seed(planner):
     after = evaluate(p, "HalfCheetah-source", seeds=[0, 1], **kw)
     assert after.returns[1] == alone.returns[0]
     assert p.seed == 1
+
+
+def test_receding_horizon_executes_the_plan_then_replans(planner, tmp_path):
+    p, _, src = planner
+    rh = CEDGEPlanner(p.prior, p.energies, p.guidance, p.action_space, seed=3, replan_every=2)
+    calls = []
+    original = rh.plan
+
+    def counting_plan(obs, gen=None):
+        out = original(obs, gen)
+        calls.append(out[1].clone())
+        return out
+
+    rh.plan = counting_plan
+    obs = src["observations"][:2]
+    a0, _ = rh.predict(obs, episode_start=np.ones(2, bool))
+    a1, _ = rh.predict(obs, episode_start=np.zeros(2, bool))
+    assert len(calls) == 1  # the second action comes from the same plan
+    torch.testing.assert_close(torch.as_tensor(a0), calls[0][:, 0, 17:].clamp(-1, 1))
+    torch.testing.assert_close(torch.as_tensor(a1), calls[0][:, 1, 17:].clamp(-1, 1))
+    rh.predict(obs, episode_start=np.zeros(2, bool))
+    assert len(calls) == 2  # plan used up: replanned
+    rh.predict(obs, episode_start=np.array([False, True]))
+    assert len(calls) == 3  # an episode start replans at once
+    rh.plan = original
+    rh.save(str(tmp_path / "rh"))
+    assert CEDGEPlanner.load(str(tmp_path / "rh")).replan_every == 2
+    with pytest.raises(ValueError, match="replan_every"):
+        CEDGEPlanner(p.prior, p.energies, p.guidance, p.action_space, replan_every=5)
