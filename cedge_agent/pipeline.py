@@ -73,6 +73,9 @@ class PipelineConfig:
     eval: EvalConfig = field(default_factory=EvalConfig)
     # IQL's locomotion reward scaling: rewards x 1000 / (max - min episode return of the real data).
     iql_reward_normalization: bool = True
+    # The planner executes this many actions of each chosen segment before planning again
+    # (1 = every step, the paper's MPC).
+    planner_replan_every: int = 1
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -392,7 +395,7 @@ class Pipeline:
 
         env = make(self.spec.task)
         planner = CEDGEPlanner(self.prior(), self.energies(), self.config.cedge.guidance, env.action_space,
-                               seed=self.spec.seed)
+                               seed=self.spec.seed, replan_every=self.config.planner_replan_every)
         env.close()
         planner.save(self.path("planner"))
         return {"agent": self.path("planner"), "kind": "planner"}, False
