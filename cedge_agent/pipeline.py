@@ -118,7 +118,8 @@ def preset_config(preset: str, task: str, seed: int = 0) -> PipelineConfig:
             cedge,
             prior=dataclasses.replace(cedge.prior, steps=1_500, log_every=50, ckpt_every=500),
             energy=dataclasses.replace(cedge.energy, steps=1_500, log_every=50, ckpt_every=500),
-            guidance=dataclasses.replace(cedge.guidance, n_candidates=16),
+            # float32: at 16 candidates the sampler is bound by per-op overhead, where bf16 casts cost more
+            guidance=dataclasses.replace(cedge.guidance, n_candidates=16, dtype="float32"),
         )
         return PipelineConfig(
             data=DataConfig(source_transitions=100_000, target_transitions=5_000, target_finetune_steps=0),
@@ -127,7 +128,8 @@ def preset_config(preset: str, task: str, seed: int = 0) -> PipelineConfig:
             synthetic=SyntheticConfig(budget_transitions=30_000, batch_segments=1024, unguided_segments=512,
                                       quality_transitions=500, seed=seed),
             iql=dataclasses.replace(IQLConfig(), max_steps=5_000, seed=seed, **_iql_intervals(5_000)),
-            eval=EvalConfig(episodes=2, n_envs=2, planner_episodes=2),
+            eval=EvalConfig(episodes=2, n_envs=2, planner_episodes=1),
+            planner_replan_every=2,
         )
     # smoke
     return PipelineConfig(
