@@ -9,7 +9,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 from collections.abc import Mapping
 from typing import Any
 
@@ -17,27 +16,7 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
-
-def _tmp_path(path: str) -> str:
-    d = os.path.dirname(os.path.abspath(path))
-    os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-" + os.path.basename(path) + "-", dir=d)
-    os.close(fd)
-    return tmp
-
-
-def atomic_write_text(path: str, text: str) -> None:
-    """Write text to ``path`` via a temporary file and os.replace (never a half file)."""
-    tmp = _tmp_path(path)
-    try:
-        with open(tmp, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+from odrl_envs.atomic import atomic_write, atomic_write_text  # noqa: F401  (re-exported)
 
 
 def save_json(path: str, obj: Any) -> None:
@@ -53,13 +32,8 @@ def load_json(path: str) -> Any:
 
 def save_tensors(path: str, tensors: Mapping[str, torch.Tensor]) -> None:
     """Atomically save a flat name -> tensor dict as safetensors (tensors moved to CPU, contiguous)."""
-    tmp = _tmp_path(path)
-    try:
-        save_file({k: v.detach().to("cpu").contiguous() for k, v in tensors.items()}, tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    cpu = {k: v.detach().to("cpu").contiguous() for k, v in tensors.items()}
+    atomic_write(path, lambda tmp: save_file(cpu, tmp))
 
 
 def load_tensors(path: str, device: str | torch.device = "cpu") -> dict[str, torch.Tensor]:
@@ -89,13 +63,7 @@ def check_state_dict(module: torch.nn.Module, state: Mapping[str, torch.Tensor],
 
 def save_training_state(path: str, state: Mapping[str, Any]) -> None:
     """Atomically save a resumable training checkpoint (tensors, numbers, strings, nested dicts only)."""
-    tmp = _tmp_path(path)
-    try:
-        torch.save(dict(state), tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    atomic_write(path, lambda tmp: torch.save(dict(state), tmp))
 
 
 def load_training_state(path: str, device: str | torch.device = "cpu") -> dict[str, Any]:

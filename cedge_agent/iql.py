@@ -41,6 +41,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from odrl_envs.atomic import atomic_write, atomic_write_json
+
 CHECKPOINT_FORMAT = "cedge-iql-v1"
 REQUIRED_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals")
 
@@ -462,12 +464,7 @@ class IQL:
 
 
 def _atomic_torch_save(obj: Any, path: str | os.PathLike) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-    return path
+    return Path(atomic_write(path, lambda tmp: torch.save(obj, tmp)))
 
 
 def _load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
@@ -686,9 +683,7 @@ def train_iql(
 
 
 def _write_json_atomic(path: Path, obj: Any) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True, default=str))
-    os.replace(tmp, path)
+    atomic_write_json(path, obj, indent=2, sort_keys=True, default=str)
 
 
 def _read_log(path: Path) -> list[dict[str, str]]:

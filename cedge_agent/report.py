@@ -14,6 +14,8 @@ from collections import defaultdict
 
 import numpy as np
 
+from odrl_envs.atomic import atomic_write, atomic_write_text
+
 RESULTS_RELPATH = os.path.join("eval", "results.json")
 
 
@@ -103,10 +105,8 @@ def plot(table: dict[tuple[str, str], dict], path: str) -> str:
     ax.axhline(0, color="black", linewidth=0.5)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    tmp = f"{path}.{os.getpid()}.tmp.png"
-    fig.savefig(tmp, dpi=120)
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
     plt.close(fig)
-    os.replace(tmp, path)
     return path
 
 
@@ -171,9 +171,5 @@ def build_report(runs_dir: str, out_dir: str | None = None) -> tuple[str, str]:
     if quality:
         parts += ["", "## Synthetic data: mean target-dynamics error of transitions", "", quality]
     parts += ["", f"![scores]({os.path.basename(png)})", ""]
-    md_path = os.path.join(out_dir, "report.md")
-    tmp = f"{md_path}.{os.getpid()}.tmp"
-    with open(tmp, "w", encoding="utf-8") as f:
-        f.write("\n".join(parts))
-    os.replace(tmp, md_path)
+    md_path = atomic_write_text(os.path.join(out_dir, "report.md"), "\n".join(parts))
     return md_path, png

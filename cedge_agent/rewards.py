@@ -25,6 +25,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from odrl_envs.atomic import atomic_write
+
 REWARD_FORMAT = "cedge-reward-model-v1"
 
 
@@ -102,12 +104,7 @@ class RewardModel(nn.Module):
             "state_dict": self.state_dict(),
             "extra": json.dumps(dict(extra or {}), default=str),
         }
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-        torch.save(state, tmp)
-        os.replace(tmp, path)
-        return path
+        return Path(atomic_write(path, lambda tmp: torch.save(state, tmp)))
 
     @classmethod
     def load(cls, path: str | os.PathLike, device: str | torch.device = "cpu") -> RewardModel:

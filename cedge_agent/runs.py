@@ -20,14 +20,9 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+from odrl_envs.atomic import atomic_write_json  # keys keep insertion order: stages in the order they ran
+
 RUN_FILE = "run.json"
-
-
-def atomic_write_json(path: str, obj: Any) -> None:
-    tmp = f"{path}.{os.getpid()}.tmp"
-    with open(tmp, "w", encoding="utf-8") as f:
-        json.dump(obj, f, indent=1)  # insertion order: stages stay in the order they ran
-    os.replace(tmp, path)
 
 
 def sha256_json(obj: Any) -> str:

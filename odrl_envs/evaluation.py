@@ -17,6 +17,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 import odrl_envs  # noqa: F401  (registers the worlds)
+from odrl_envs.atomic import atomic_write, atomic_write_json
 from odrl_envs.scores import normalized_score
 from odrl_envs.tasks import resolve_task_id
 
@@ -60,20 +61,17 @@ class EvaluationResult:
     def save(self, directory: str, stem: str = "results") -> tuple[str, str]:
         """Write `{stem}.json` and `{stem}.csv` (one row per episode) atomically."""
         os.makedirs(directory, exist_ok=True)
-        json_path = os.path.join(directory, f"{stem}.json")
-        csv_path = os.path.join(directory, f"{stem}.csv")
-        tmp = f"{json_path}.{os.getpid()}.tmp"
-        with open(tmp, "w", encoding="utf-8") as f:
-            json.dump(self.to_json(), f, indent=1)
-        os.replace(tmp, json_path)
-        tmp = f"{csv_path}.{os.getpid()}.tmp"
-        with open(tmp, "w", newline="", encoding="utf-8") as f:
-            writer = csv.writer(f)
-            writer.writerow(["task", "seed", "episode", "return", "length", "normalized_score"])
-            for seed, rets, lens, scores in zip(self.seeds, self.returns, self.lengths, self.normalized_scores):
-                for i, (r, n, s) in enumerate(zip(rets, lens, scores)):
-                    writer.writerow([self.task, seed, i, f"{r:.6f}", n, f"{s:.6f}"])
-        os.replace(tmp, csv_path)
+        json_path = atomic_write_json(os.path.join(directory, f"{stem}.json"), self.to_json())
+
+        def write_csv(tmp: str) -> None:
+            with open(tmp, "w", newline="", encoding="utf-8") as f:
+                writer = csv.writer(f)
+                writer.writerow(["task", "seed", "episode", "return", "length", "normalized_score"])
+                for seed, rets, lens, scores in zip(self.seeds, self.returns, self.lengths, self.normalized_scores):
+                    for i, (r, n, s) in enumerate(zip(rets, lens, scores)):
+                        writer.writerow([self.task, seed, i, f"{r:.6f}", n, f"{s:.6f}"])
+
+        csv_path = atomic_write(os.path.join(directory, f"{stem}.csv"), write_csv)
         return json_path, csv_path
 
 

@@ -27,6 +27,7 @@ from safetensors.torch import load_file, save_file
 from tqdm.auto import tqdm
 
 import odrl_envs  # noqa: F401  (registers the worlds)
+from odrl_envs.atomic import atomic_write, atomic_write_json
 from odrl_envs.envs import ROBOTS
 from odrl_envs.scores import normalized_score
 
@@ -68,12 +69,6 @@ class BehaviourConfig:
 
 def source_env_id(robot: str) -> str:
     return f"{robot}-source"
-
-
-def _atomic_write(path: str, write) -> None:
-    tmp = f"{path}.{os.getpid()}.tmp"
-    write(tmp)
-    os.replace(tmp, path)
 
 
 def _build_sac(config: BehaviourConfig, env):
@@ -163,7 +158,7 @@ def _save_checkpoint(run_dir: str, model, state: dict) -> None:
         with open(tmp, "wb") as f:
             np.savez(f, **arrays)
 
-    _atomic_write(os.path.join(run_dir, "replay.npz"), write_replay)
+    atomic_write(os.path.join(run_dir, "replay.npz"), write_replay)
     ckpt = {
         "tensors": policy_tensors(model),
         "actor_optimizer": model.actor.optimizer.state_dict(),
@@ -173,7 +168,7 @@ def _save_checkpoint(run_dir: str, model, state: dict) -> None:
         "n_updates": model._n_updates,
         "state": state,
     }
-    _atomic_write(os.path.join(run_dir, "checkpoint.pt"), lambda tmp: torch.save(ckpt, tmp))
+    atomic_write(os.path.join(run_dir, "checkpoint.pt"), lambda tmp: torch.save(ckpt, tmp))
 
 
 def _load_checkpoint(run_dir: str, model) -> dict | None:
@@ -218,7 +213,7 @@ def _write_log(path: str, rows: list[dict]) -> None:
             for row in rows:
                 w.writerow({k: row[k] for k in LOG_FIELDS})
 
-    _atomic_write(path, write)
+    atomic_write(path, write)
 
 
 # --------------------------------------------------------------------------------------------
@@ -243,7 +238,7 @@ def train_behaviour(config: BehaviourConfig, run_dir: str, export_dir: str | Non
                 "pass the same options or another --run-dir"
             )
     else:
-        _atomic_write(config_path, lambda tmp: open(tmp, "w", encoding="utf-8").write(json.dumps(config_json, indent=1)))
+        atomic_write_json(config_path, config_json)
 
     env_id = source_env_id(config.robot)
     env = gymnasium.make(env_id)
@@ -307,7 +302,7 @@ def export_policy(config: BehaviourConfig, run_dir: str, export_dir: str | None 
     os.makedirs(export_dir, exist_ok=True)
     tensors = load_file(os.path.join(run_dir, "candidate.safetensors"))
     weights_path = os.path.join(export_dir, WEIGHTS_FILE)
-    _atomic_write(weights_path, lambda tmp: save_file(tensors, tmp))
+    atomic_write(weights_path, lambda tmp: save_file(tensors, tmp))
     log = _read_log(run_dir)
     _write_log(os.path.join(export_dir, LOG_FILE), log)
     record = {
@@ -323,10 +318,7 @@ def export_policy(config: BehaviourConfig, run_dir: str, export_dir: str | None 
         "sha256": file_sha256(weights_path),
         "command": f"python -m odrl_envs.collect behaviour --robot {config.robot} --seed {config.seed}",
     }
-    _atomic_write(
-        os.path.join(export_dir, INFO_FILE),
-        lambda tmp: open(tmp, "w", encoding="utf-8").write(json.dumps(record, indent=1)),
-    )
+    atomic_write_json(os.path.join(export_dir, INFO_FILE), record)
     return record
 
 
