@@ -515,24 +515,9 @@ def evaluate_policy_in_env(
     Returns mean/std return and, when the task has a reference score, the normalized score.
     Episodes are seeded seed, seed+1, ...
     """
-    import gymnasium
+    from odrl_envs.evaluation import deterministic_returns
 
-    import odrl_envs  # noqa: F401  (registers the task ids)
-
-    made = gymnasium.make(env) if isinstance(env, str) else env()
-    returns = []
-    try:
-        for i in range(n_episodes):
-            obs, _ = made.reset(seed=seed + i)
-            total, done = 0.0, False
-            while not done:
-                action, _ = policy.predict(obs, deterministic=True)
-                obs, reward, terminated, truncated, _ = made.step(action)
-                total += float(reward)
-                done = terminated or truncated
-            returns.append(total)
-    finally:
-        made.close()
+    returns = deterministic_returns(policy, env, n_episodes, seed)
     out = {"eval_return_mean": float(np.mean(returns)), "eval_return_std": float(np.std(returns))}
     task = task or (env if isinstance(env, str) else None)
     if task is not None:

@@ -75,6 +75,29 @@ class EvaluationResult:
         return json_path, csv_path
 
 
+def deterministic_returns(agent, env, episodes: int, seed: int = 0) -> np.ndarray:
+    """Undiscounted returns of `episodes` deterministic episodes of `agent.predict` in one env.
+
+    `env`: an env id, or a factory returning a gymnasium env. Episodes are seeded seed, seed+1, ...
+    (A light single-env loop for evaluations inside training; `evaluate` is the full one.)
+    """
+    made = gymnasium.make(env) if isinstance(env, str) else env()
+    returns = []
+    try:
+        for i in range(episodes):
+            obs, _ = made.reset(seed=seed + i)
+            total, done = 0.0, False
+            while not done:
+                action, _ = agent.predict(obs, deterministic=True)
+                obs, reward, terminated, truncated, _ = made.step(action)
+                total += float(reward)
+                done = terminated or truncated
+            returns.append(total)
+    finally:
+        made.close()
+    return np.asarray(returns)
+
+
 def make_vec_env(task: str, n_envs: int, seed: int, env_kwargs: dict | None = None):
     """An SB3 DummyVecEnv of `n_envs` Monitor-wrapped copies of `task`, seeded seed, seed+1, ..."""
     from stable_baselines3.common.monitor import Monitor

@@ -29,6 +29,7 @@ from tqdm.auto import tqdm
 import odrl_envs  # noqa: F401  (registers the worlds)
 from odrl_envs.atomic import atomic_write, atomic_write_json
 from odrl_envs.envs import ROBOTS
+from odrl_envs.evaluation import deterministic_returns
 from odrl_envs.scores import normalized_score
 
 POLICY_DIR = os.path.join(os.path.dirname(__file__), "policies")
@@ -102,23 +103,6 @@ def load_policy_tensors(model, tensors: dict[str, torch.Tensor]) -> None:
     model.policy.load_state_dict(policy_state)
     with torch.no_grad():
         model.log_ent_coef.copy_(tensors["log_ent_coef"].reshape(model.log_ent_coef.shape))
-
-
-def evaluate_deterministic(model, env_id: str, episodes: int, seed: int) -> np.ndarray:
-    """Undiscounted returns of `episodes` deterministic episodes, seeded seed, seed+1, ..."""
-    env = gymnasium.make(env_id)
-    returns = []
-    for i in range(episodes):
-        obs, _ = env.reset(seed=seed + i)
-        done, total = False, 0.0
-        while not done:
-            action, _ = model.predict(obs, deterministic=True)
-            obs, reward, terminated, truncated, _ = env.step(action)
-            total += float(reward)
-            done = terminated or truncated
-        returns.append(total)
-    env.close()
-    return np.asarray(returns)
 
 
 class _ProgressCallback:
@@ -256,7 +240,7 @@ def train_behaviour(config: BehaviourConfig, run_dir: str, export_dir: str | Non
     while model.num_timesteps < config.max_timesteps:
         chunk = min(config.eval_every, config.max_timesteps - model.num_timesteps)
         model.learn(chunk, callback=progress.callback, reset_num_timesteps=False)
-        returns = evaluate_deterministic(model, env_id, config.eval_episodes, seed=10_000 + config.seed)
+        returns = deterministic_returns(model, env_id, config.eval_episodes, seed=10_000 + config.seed)
         score = float(normalized_score(env_id, returns.mean()))
         state["wall_time_s"] = time.time() - started
         log.append(
