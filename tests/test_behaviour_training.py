@@ -1,0 +1,70 @@
+"""Medium-policy training: checkpoints, resume after a kill, export, weights-only reload."""
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from odrl_envs.datasets.behaviour import BehaviourConfig, load_behaviour_policy, train_behaviour
+
+CONFIG = dict(robot="Hopper", max_timesteps=600, eval_every=200, eval_episodes=1, learning_starts=100,
+              buffer_size=10_000, band_low=0.0, stop_score=35.0)
+
+SCRIPT = """
+import sys, torch
+torch.set_num_threads(1)
+from odrl_envs.datasets.behaviour import BehaviourConfig, train_behaviour
+train_behaviour(BehaviourConfig(**{config}), sys.argv[1], export_dir=sys.argv[2])
+"""
+
+
+def _log_steps(run_dir):
+    with open(os.path.join(run_dir, "train_log.csv")) as f:
+        return [int(float(r["timesteps"])) for r in csv.DictReader(f)]
+
+
+def test_killed_training_resumes_from_its_checkpoint_and_exports(tmp_path):
+    run_dir, export_dir = str(tmp_path / "run"), str(tmp_path / "export")
+    proc = subprocess.Popen([sys.executable, "-c", SCRIPT.format(config=repr(CONFIG)), run_dir, export_dir],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 180
+        while time.time() < deadline and not os.path.exists(os.path.join(run_dir, "checkpoint.pt")):
+            assert proc.poll() is None, "training ended before its first checkpoint"
+            time.sleep(0.1)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    stopped_at = _log_steps(run_dir)
+    assert stopped_at and stopped_at[-1] < 600
+    torch.set_num_threads(1)
+    record = train_behaviour(BehaviourConfig(**CONFIG), run_dir, export_dir=export_dir)
+    steps = _log_steps(run_dir)
+    # one row per evaluation, continuing where the killed run stopped (no restart from 0)
+    assert steps == list(range(200, 601, 200))
+    assert steps[: len(stopped_at)] == stopped_at
+    with open(os.path.join(export_dir, "info.json")) as f:
+        info = json.load(f)
+    assert info == json.loads(json.dumps(record)) and info["timesteps"] in steps
+    model, _ = load_behaviour_policy("Hopper", policy_dir=export_dir)
+    obs = np.zeros(11, np.float32)
+    a, _ = model.predict(obs, deterministic=True)
+    assert a.shape == (3,) and np.all(np.abs(a) <= 1)
+
+
+def test_a_run_directory_of_another_config_is_refused(tmp_path):
+    run_dir = str(tmp_path / "run")
+    os.makedirs(run_dir)
+    with open(os.path.join(run_dir, "config.json"), "w") as f:
+        json.dump({**BehaviourConfig(**CONFIG).__dict__, "seed": 7, "net_arch": [256, 256]}, f)
+    with pytest.raises(ValueError, match="another config"):
+        train_behaviour(BehaviourConfig(**CONFIG), run_dir)
