@@ -383,13 +383,30 @@ class Pipeline:
         return {"dir": artifact, "cache_key": key, "content_hash": prior.content_hash(), "data": hashes}, reused
 
     def stage_energies(self) -> tuple[dict, bool]:
-        from cedge_agent.energies import train_energies
+        """Energies depend on the target, the prior and their own config, not on how they guide:
+        every method and ablation on this target with this prior shares one cached set."""
+        from cedge_agent.energies import ENERGY_JSON, EnergySet, train_energies
 
         source, target = self.datasets()
-        es = train_energies(source, target, self.prior(), self.config.cedge, self.path("energies"), device=self.device,
-                            progress=self.progress, task=self.spec.task)
+        prior = self.prior()
+        # guidance settings do not change training: leave them out of what the energies record
+        train_config = dataclasses.replace(self.config.cedge, guidance=GuidanceConfig())
+        key = sha256_json({"energy": dataclasses.asdict(train_config.energy), "prior": prior.content_hash(),
+                           "data": [source.metadata["content_sha256"], target.metadata["content_sha256"]],
+                           "seed": train_config.seed, "task": self.spec.task})[:16]
+        cache_dir = os.path.join(self.prior_cache, "energies", f"{self.spec.task}-{key}")
+        artifact = os.path.join(cache_dir, "energies")
+        os.makedirs(cache_dir, exist_ok=True)
+        with _exclusive(os.path.join(cache_dir, ".lock")):
+            reused = os.path.exists(os.path.join(artifact, ENERGY_JSON))  # written last, atomically
+            if reused:
+                es = EnergySet.load(artifact, prior, self.device)
+                print(f"[energies] reusing {cache_dir} (same target, prior, data and config)")
+            else:
+                es = train_energies(source, target, prior, train_config, cache_dir, device=self.device,
+                                    progress=self.progress, task=self.spec.task)
         self._energies = es
-        return {"dir": self.path("energies", "energies"), "content_hash": es.content_hash()}, False
+        return {"dir": artifact, "cache_key": key, "content_hash": es.content_hash()}, reused
 
     def stage_planner(self) -> tuple[dict, bool]:
         from cedge_agent.planner import CEDGEPlanner

@@ -90,6 +90,10 @@ def test_second_target_of_the_same_robot_reuses_the_prior(workspace):
     assert p2["outputs"]["content_hash"] == p1["outputs"]["content_hash"]
     # the energies are per target: trained anew, against the same prior
     assert second["stages"]["energies"]["reused"] is False
+    # ... and shared by every method on that target
+    _, third = _train(workspace, "cedge-policy", "--no-eval", task="HalfCheetah-friction-0.5", run_name="policy-b")
+    assert third["stages"]["energies"]["reused"] is True
+    assert third["stages"]["energies"]["outputs"]["dir"] == second["stages"]["energies"]["outputs"]["dir"]
 
 
 def test_killed_run_resumes_the_interrupted_stage(workspace, tmp_path):
