@@ -34,18 +34,19 @@ def matmul_gflops(dtype: torch.dtype, threads: int, n: int = 200) -> float:
     return 2 * 512 * 256 * 256 * n / (time.perf_counter() - t) / 1e9
 
 
-def make_learner(dtype: str, seed: int = 0) -> tuple[IQL, MixedSampler]:
+def make_learner(dtype: str, compiled: bool, seed: int = 0) -> tuple[IQL, MixedSampler]:
     torch.manual_seed(seed)
-    learner = IQL(OBS, ACT, IQLConfig(matmul_dtype=dtype, seed=seed))
+    learner = IQL(OBS, ACT, IQLConfig(matmul_dtype=dtype, compile=compiled, seed=seed))
     g = torch.Generator().manual_seed(seed)
     width = 2 * OBS + 2 * ACT + 2
     data = torch.randn(200_000, width, generator=g)
     return learner, MixedSampler([data[:100_000], data[100_000:]], [256, 256], seed)
 
 
-def bench_updates(threads_list, dtypes, window: int, repeats: int) -> dict:
-    setups = {(t, d): make_learner(d) for t in threads_list for d in dtypes}
-    for (t, _), (learner, sampler) in setups.items():
+def bench_updates(threads_list, variants, window: int, repeats: int) -> dict:
+    """variants: (dtype, compiled) pairs; compilation happens in the warm-up, outside the timing."""
+    setups = {(t, d, c): make_learner(d, c) for t in threads_list for d, c in variants}
+    for (t, _, _), (learner, sampler) in setups.items():
         torch.set_num_threads(t)
         for _ in range(10):
             learner.update(sampler.sample())
@@ -93,7 +94,9 @@ def bf16_fidelity(steps: int) -> dict[str, float]:
     learners = {}
     for dtype in ("float32", "bfloat16"):
         torch.manual_seed(0)
-        learners[dtype] = IQL(OBS, ACT, IQLConfig(matmul_dtype=dtype, max_steps=steps), mean, std)
+        # bfloat16 as the cpu preset runs it: compiled
+        learners[dtype] = IQL(OBS, ACT, IQLConfig(matmul_dtype=dtype, compile=dtype == "bfloat16", max_steps=steps),
+                              mean, std)
     learners["bfloat16"].actor.load_state_dict(learners["float32"].actor.state_dict())
     for name in ("q", "q_target", "v"):
         getattr(learners["bfloat16"], name).load_state_dict(getattr(learners["float32"], name).state_dict())
@@ -127,22 +130,27 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     p.add_argument("--fidelity-steps", type=int, default=2000)
+    p.add_argument("--no-compile", action="store_true", help="skip the torch.compile variants")
     args = p.parse_args()
 
     print(f"load average before: {os.getloadavg()}  (2 cores; background jobs share them)")
     for t in args.threads:
         print(f"matmul 512x256x256, {t} thread(s): float32 {matmul_gflops(torch.float32, t):.0f} GFLOP/s, "
               f"bfloat16 {matmul_gflops(torch.bfloat16, t):.0f} GFLOP/s")
-    rates = bench_updates(args.threads, ["float32", "bfloat16"], args.window, args.repeats)
+    variants = [(d, c) for c in (False, True) for d in ("float32", "bfloat16")]
+    if args.no_compile:
+        variants = [v for v in variants if not v[1]]
+    rates = bench_updates(args.threads, variants, args.window, args.repeats)
     print("\nIQL updates/s, batch 256 + 256, HalfCheetah dims (obs 17, act 6), hidden 256:")
-    print("threads  dtype     median    min    max")
-    for (t, d), r in rates.items():
-        print(f"{t:>7d}  {d:<8s} {np.median(r):7.1f} {min(r):6.1f} {max(r):6.1f}")
+    print("threads  dtype     mode      median    min    max")
+    for (t, d, c), r in rates.items():
+        mode = "compiled" if c else "eager"
+        print(f"{t:>7d}  {d:<8s}  {mode:<8s} {np.median(r):7.1f} {min(r):6.1f} {max(r):6.1f}")
     # one update is ~1.1 GFLOP (7 MLP forwards, 4 backwards at 512 rows): the float32 ceiling is
     # about (single-thread float32 GFLOP/s) / 1.1 updates/s
     print(f"load average after: {os.getloadavg()}")
     if args.fidelity_steps > 0:
-        print(f"\nbfloat16 vs float32 after {args.fidelity_steps} identical updates on HalfCheetah rollouts:")
+        print(f"\nbfloat16 (compiled) vs float32 (eager) after {args.fidelity_steps} identical updates on HalfCheetah rollouts:")
         for k, v in bf16_fidelity(args.fidelity_steps).items():
             print(f"  {k}: {v:.4g}" if isinstance(v, float) else f"  {k}: {v}")
 

@@ -32,6 +32,7 @@ import json
 import math
 import os
 import time
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -43,7 +44,7 @@ from torch import nn
 
 from odrl_envs.atomic import atomic_write, atomic_write_json
 
-CHECKPOINT_FORMAT = "cedge-iql-v1"
+CHECKPOINT_FORMAT = "cedge-iql-v2"  # v2: twin Q stored as batched (2, out, in) weights
 REQUIRED_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals")
 
 
@@ -71,6 +72,9 @@ class IQLConfig:
     action_clip_eps: float = 1e-5  # squashed dataset actions are clipped to +-(1 - eps) for atanh
     obs_std_min: float = 1e-3  # guard for (near-)constant observation dimensions
     matmul_dtype: str = "float32"  # "bfloat16": autocast matmuls (CPU AMX / GPU); see benchmarks
+    # torch.compile the loss computation (forward + backward fused by inductor; ~20-30 s of compile
+    # once, then ~1.4x faster on CPU). Falls back to eager with a warning if compilation fails.
+    compile: bool = False
     eval_every: int = 10_000  # steps between evaluations (0: never)
     eval_episodes: int = 10
     log_every: int = 1_000
@@ -114,10 +118,11 @@ class IQLConfig:
 
 
 IQL_PRESETS: dict[str, IQLConfig] = {
-    "paper": IQLConfig(),
+    "paper": IQLConfig(compile=True),
     # a CPU-sized run: same method, a tenth of the steps, bfloat16 matmuls (AMX; ~1.6x on this CPU,
     # Q within ~1 % of float32 after 1000 identical updates, see benchmarks/bench_iql.py)
-    "cpu": IQLConfig(max_steps=50_000, eval_every=5_000, checkpoint_every=10_000, matmul_dtype="bfloat16"),
+    "cpu": IQLConfig(max_steps=50_000, eval_every=5_000, checkpoint_every=10_000, matmul_dtype="bfloat16",
+                     compile=True),
     # seconds: for tests and wiring checks
     "smoke": IQLConfig(max_steps=200, eval_every=100, eval_episodes=1, log_every=50, checkpoint_every=100),
 }
@@ -228,15 +233,39 @@ def _mlp(in_dim: int, hidden: int, out_dim: int | None) -> nn.Sequential:
 
 
 class TwinQ(nn.Module):
-    """Two Q networks Q_i(s, a), each a two-layer MLP; input (B, obs+act), output (2, B)."""
+    """Two Q networks Q_i(s, a), each a two-layer MLP; input (B, obs+act), output (2, B).
 
-    def __init__(self, in_dim: int, hidden: int) -> None:
+    Both members are computed together with batched matmuls (one call per layer instead of two);
+    ``weights[l]`` is (2, out, in) and ``biases[l]`` (2, 1, out), member i being the nn.Linear
+    layer with weight ``weights[l][i]`` and bias ``biases[l][i, 0]`` (see :meth:`member_state`).
+    """
+
+    def __init__(self, in_dim: int, hidden: int, members: int = 2) -> None:
         super().__init__()
-        self.q1 = _mlp(in_dim, hidden, 1)
-        self.q2 = _mlp(in_dim, hidden, 1)
+        dims = [(hidden, in_dim), (hidden, hidden), (1, hidden)]
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for out_d, in_d in dims:
+            bound = 1.0 / math.sqrt(in_d)  # nn.Linear's default init, per member
+            self.weights.append(nn.Parameter(torch.empty(members, out_d, in_d).uniform_(-bound, bound)))
+            self.biases.append(nn.Parameter(torch.empty(members, 1, out_d).uniform_(-bound, bound)))
 
     def forward(self, sa: torch.Tensor) -> torch.Tensor:
-        return torch.stack((self.q1(sa).squeeze(-1), self.q2(sa).squeeze(-1)))
+        h = sa.unsqueeze(0).expand(self.weights[0].shape[0], -1, -1)
+        last = len(self.weights) - 1
+        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+            h = torch.baddbmm(b, h, w.transpose(1, 2))
+            if i < last:
+                h = torch.relu(h)
+        return h.squeeze(-1)
+
+    def member_state(self, i: int) -> dict[str, torch.Tensor]:
+        """Member i as the state dict of Linear-ReLU-Linear-ReLU-Linear (keys 0, 2, 4)."""
+        out: dict[str, torch.Tensor] = {}
+        for layer, (w, b) in enumerate(zip(self.weights, self.biases)):
+            out[f"{2 * layer}.weight"] = w[i].detach().clone()
+            out[f"{2 * layer}.bias"] = b[i, 0].detach().clone()
+        return out
 
 
 class Actor(nn.Module):
@@ -318,6 +347,8 @@ class IQL:
         self._q_target_params = list(self.q_target.parameters())
         self._mean_t = torch.as_tensor(self.obs_mean, device=self.device)
         self._std_t = torch.as_tensor(self.obs_std, device=self.device)
+        self._loss_fn: Callable | None = None
+        self.compile_failed = False  # set when torch.compile failed and updates run eager
         self.step = 0
 
     # ---- data -------------------------------------------------------------------------------------
@@ -346,8 +377,8 @@ class IQL:
         return self.action_low + 0.5 * (squashed + 1.0) * (self.action_high - self.action_low)
 
     # ---- one gradient step --------------------------------------------------------------------------
-    def update(self, batch: torch.Tensor) -> dict[str, torch.Tensor]:
-        """One IQL step on a packed batch (B, width); returns detached scalar losses (tensors)."""
+    def losses(self, batch: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(v_loss, q_loss, actor_loss, mean advantage) on a packed batch (B, width); no side effects."""
         c, o, a = self.config, self.obs_dim, self.act_dim
         obs, act, u = batch[:, :o], batch[:, o : o + a], batch[:, o + a : o + 2 * a]
         rew, nxt, done = batch[:, o + 2 * a], batch[:, o + 2 * a + 1 : 2 * o + 2 * a + 1], batch[:, -1]
@@ -369,7 +400,25 @@ class IQL:
         log_prob = (-0.5 * ((u - mu) * torch.exp(-log_std)).square() - log_std).sum(-1) - 0.5 * a * math.log(2 * math.pi)
         weights = torch.exp(c.temperature * adv.detach()).clamp(max=c.max_adv_weight)
         actor_loss = -(weights * log_prob).mean()
+        return v_loss, q_loss, actor_loss, adv.detach().mean()
 
+    def _compiled_losses(self, batch: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """`losses` through torch.compile, built on first use; eager (with a warning) if that fails."""
+        if self._loss_fn is None:
+            self._loss_fn = torch.compile(self.losses, dynamic=False)
+        try:
+            return self._loss_fn(batch)
+        except Exception as exc:  # inductor needs a C++ compiler; never lose a run over it
+            warnings.warn(f"IQL: torch.compile failed ({type(exc).__name__}: {exc}); continuing in eager mode",
+                          RuntimeWarning, stacklevel=3)
+            self._loss_fn = self.losses
+            self.compile_failed = True
+            return self.losses(batch)
+
+    def update(self, batch: torch.Tensor) -> dict[str, torch.Tensor]:
+        """One IQL step on a packed batch (B, width); returns detached scalar losses (tensors)."""
+        c = self.config
+        v_loss, q_loss, actor_loss, adv_mean = self._compiled_losses(batch) if c.compile else self.losses(batch)
         if c.actor_cosine_lr:
             self.optimizer.param_groups[2]["lr"] = c.lr * 0.5 * (1.0 + math.cos(math.pi * min(self.step, c.max_steps) / c.max_steps))
         self.optimizer.zero_grad(set_to_none=True)
@@ -378,7 +427,7 @@ class IQL:
         with torch.no_grad():
             torch._foreach_lerp_(self._q_target_params, self._q_params, c.tau)
         self.step += 1
-        return {"v_loss": v_loss.detach(), "q_loss": q_loss.detach(), "actor_loss": actor_loss.detach(), "adv_mean": adv.detach().mean()}
+        return {"v_loss": v_loss.detach(), "q_loss": q_loss.detach(), "actor_loss": actor_loss.detach(), "adv_mean": adv_mean}
 
     # ---- acting ---------------------------------------------------------------------------------------
     @torch.no_grad()
@@ -730,28 +779,23 @@ def export_sb3(learner: IQL, path: str | os.PathLike) -> Path:
     mean = torch.as_tensor(learner.obs_mean, dtype=torch.float64)
     std = torch.as_tensor(learner.obs_std, dtype=torch.float64)
 
-    def folded(linear: nn.Linear, n_obs_cols: int) -> dict[str, torch.Tensor]:
+    def folded_state(state: Mapping[str, torch.Tensor], n_obs_cols: int) -> dict[str, torch.Tensor]:
         # first layer on raw obs: W[:, :obs] / std, bias - (W[:, :obs] / std) @ mean (in float64)
-        w = linear.weight.detach().cpu().double().clone()
-        b = linear.bias.detach().cpu().double().clone()
+        state = {k: v.detach().cpu().clone() for k, v in state.items()}
+        w = state["0.weight"].double()
         w[:, :n_obs_cols] = w[:, :n_obs_cols] / std
-        b = b - w[:, :n_obs_cols] @ mean
-        return {"weight": w.float(), "bias": b.float()}
-
-    def sequential_state(seq: nn.Sequential, n_obs_cols: int) -> dict[str, torch.Tensor]:
-        state = {k: v.detach().cpu().clone() for k, v in seq.state_dict().items()}
-        first = folded(seq[0], n_obs_cols)
-        state["0.weight"], state["0.bias"] = first["weight"], first["bias"]
+        state["0.bias"] = (state["0.bias"].double() - w[:, :n_obs_cols] @ mean).float()
+        state["0.weight"] = w.float()
         return state
 
     with torch.no_grad():
         actor = model.policy.actor
-        actor.latent_pi.load_state_dict(sequential_state(learner.actor.trunk, obs_dim))
+        actor.latent_pi.load_state_dict(folded_state(learner.actor.trunk.state_dict(), obs_dim))
         actor.mu.load_state_dict({k: v.detach().cpu() for k, v in learner.actor.mu.state_dict().items()})
         actor.log_std.load_state_dict({k: v.detach().cpu() for k, v in learner.actor.log_std.state_dict().items()})
         for sb3_critic, ours in ((model.policy.critic, learner.q), (model.policy.critic_target, learner.q_target)):
-            for i, q in enumerate((ours.q1, ours.q2)):
-                sb3_critic.q_networks[i].load_state_dict(sequential_state(q, obs_dim))
+            for i in range(2):
+                sb3_critic.q_networks[i].load_state_dict(folded_state(ours.member_state(i), obs_dim))
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     stem = path.with_suffix("") if path.suffix == ".zip" else path

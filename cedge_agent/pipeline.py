@@ -102,7 +102,7 @@ def preset_config(preset: str, task: str, seed: int = 0) -> PipelineConfig:
             cedge=cedge,
             reward=RewardConfig(seed=seed),
             synthetic=SyntheticConfig(seed=seed),
-            iql=dataclasses.replace(IQLConfig(), seed=seed),
+            iql=dataclasses.replace(IQLConfig(), seed=seed, compile=True),
         )
     if preset == "cpu":
         return PipelineConfig(

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import shutil
 
 import numpy as np
 import pytest
@@ -169,3 +170,39 @@ def test_periodic_evaluation_in_the_target_world(tmp_path):
     again = evaluate_policy_in_env(learner, short, n_episodes=2, seed=cfg.seed + 10_000, task=task)
     assert again["eval_return_mean"] == pytest.approx(float(last["eval_return_mean"]), rel=1e-5)
     assert (tmp_path / "policy.zip").exists()
+
+
+def test_twin_q_members_are_the_stated_mlps():
+    """Each member of the batched twin Q is exactly Linear-ReLU-Linear-ReLU-Linear with member_state."""
+    from cedge_agent.iql import TwinQ
+
+    torch.manual_seed(0)
+    q = TwinQ(9, 16)
+    x = torch.randn(33, 9)
+    out = q(x)
+    assert out.shape == (2, 33)
+    for i in range(2):
+        mlp = torch.nn.Sequential(torch.nn.Linear(9, 16), torch.nn.ReLU(), torch.nn.Linear(16, 16), torch.nn.ReLU(),
+                                  torch.nn.Linear(16, 1))
+        mlp.load_state_dict(q.member_state(i))
+        torch.testing.assert_close(out[i], mlp(x).squeeze(-1), rtol=1e-5, atol=1e-6)
+    assert not torch.allclose(out[0], out[1])  # independent initialisation
+
+
+def test_compiled_update_follows_eager(tmp_path):
+    """torch.compile changes speed, not the algorithm: same losses and parameters after a few steps."""
+    pytest.importorskip("torch._inductor")
+    learners = []
+    for compiled in (False, True):
+        torch.manual_seed(0)
+        learners.append(IQL(4, 2, IQLConfig(hidden_dim=32, compile=compiled, max_steps=10)))
+    g = torch.Generator().manual_seed(0)
+    batches = [torch.randn(64, 2 * 4 + 2 * 2 + 2, generator=g).clamp(-0.9, 0.9) for _ in range(5)]
+    logs = [[learner.update(b) for b in batches] for learner in learners]
+    for a, b in zip(*logs):
+        for k in a:
+            torch.testing.assert_close(a[k], b[k], rtol=1e-4, atol=1e-5)
+    for p_eager, p_comp in zip(learners[0].actor.parameters(), learners[1].actor.parameters()):
+        torch.testing.assert_close(p_eager, p_comp, rtol=1e-4, atol=1e-5)
+    if shutil.which("g++") or shutil.which("c++"):
+        assert not learners[1].compile_failed  # it really ran compiled (no eager fallback)
