@@ -38,13 +38,13 @@ def matmul_gflops(dtype: torch.dtype, n: int = 1024, reps: int = 10) -> float:
     return 2 * n**3 * reps / (time.perf_counter() - t) / 1e9
 
 
-def build(robot: str, dtype: str, preset: str = "paper") -> CEDGEPlanner:
+def build(robot: str, dtype: str, preset: str = "paper", compiled: bool = False) -> CEDGEPlanner:
     cfg = make_config(preset, robot)
     od, ad = DIMS[robot]
     torch.manual_seed(0)
     prior = TrajectoryPrior(cfg.prior, od, ad, GaussianNormalizer(torch.zeros(od), torch.ones(od)))
     es = EnergySet(cfg.energy, prior)
-    return CEDGEPlanner(prior, es, GuidanceConfig(dtype=dtype, n_candidates=64), seed=0)
+    return CEDGEPlanner(prior, es, GuidanceConfig(dtype=dtype, n_candidates=64, compile=compiled), seed=0)
 
 
 def main() -> None:
@@ -55,16 +55,19 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--reps", type=int, default=2)
     ap.add_argument("--preset", default="paper", help="architecture preset (paper; cpu has a narrower return net)")
+    ap.add_argument("--modes", nargs="+", default=["eager", "compiled"], choices=["eager", "compiled"],
+                    help="compiled: GuidanceConfig(compile=True); compilation is timed separately (first decision)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     peak = {"float32": matmul_gflops(torch.float32), "bfloat16": matmul_gflops(torch.bfloat16)}
     print(f"preset={args.preset} threads={args.threads}; measured 1024^3 matmul: float32 {peak['float32']:.1f} GFLOP/s, "
           f"bfloat16 {peak['bfloat16']:.1f} GFLOP/s")
     print(f"{'robot':12s} {'H':>3s} {'envs':>4s} {'dtype':9s} {'latency_s':>9s} {'env-dec/s':>9s} "
-          f"{'samples/s':>9s} {'denoiser GFLOP/s':>16s} {'% of matmul':>11s} {'denoiser share':>14s}")
-    for robot in args.robots:
-        for dtype in args.dtypes:
-            p = build(robot, dtype, args.preset)
+          f"{'samples/s':>9s} {'denoiser GFLOP/s':>16s} {'% of matmul':>11s} {'denoiser share':>14s} {'mode':>8s} "
+          f"{'compile_s':>9s}")
+    for robot, dtype, mode in [(r, d, m) for r in args.robots for d in args.dtypes for m in args.modes]:
+        if True:
+            p = build(robot, dtype, args.preset, compiled=mode == "compiled")
             H, C = p.prior.horizon, p.prior.transition_dim
             for n_env in args.envs:
                 obs = np.random.default_rng(0).normal(size=(n_env, DIMS[robot][0])).astype(np.float32)
@@ -81,14 +84,17 @@ def main() -> None:
                     t = time.perf_counter()
                     p.prior.denoise(x, lvl, known)
                     t_den = time.perf_counter() - t
-                p.predict(obs)  # warm-up
+                t = time.perf_counter()
+                p.predict(obs)  # warm-up (and compilation for this batch size)
+                t_first = time.perf_counter() - t
                 t = time.perf_counter()
                 for _ in range(args.reps):
                     p.predict(obs)
                 lat = (time.perf_counter() - t) / args.reps
                 gf = flops / t_den / 1e9
                 print(f"{robot:12s} {H:3d} {n_env:4d} {dtype:9s} {lat:9.3f} {n_env / lat:9.2f} {n / lat:9.1f} "
-                      f"{gf:16.1f} {100 * gf / peak[dtype]:10.1f}% {100 * 20 * t_den / lat:13.0f}%", flush=True)
+                      f"{gf:16.1f} {100 * gf / peak[dtype]:10.1f}% {100 * 20 * t_den / lat:13.0f}% {mode:>8s} "
+                      f"{max(t_first - lat, 0.0):9.1f}", flush=True)
 
 
 if __name__ == "__main__":

@@ -113,6 +113,9 @@ class GuidanceConfig:
     temperature: float = 0.5  # scales the initial noise tau_T only
     n_candidates: int = 64
     dtype: Literal["float32", "bfloat16"] = "float32"  # autocast dtype of the networks
+    # torch.compile the denoiser call and the guidance gradient (inductor fuses the elementwise work
+    # that dominates on CPU); compiles once per batch size; eager with a warning if it fails
+    compile: bool = False
 
     @classmethod
     def ablation(cls, name: str, **kw: Any) -> "GuidanceConfig":

@@ -55,6 +55,8 @@ class _MatrixCache:
 
     def _matrix(self, key: object, dtype: torch.dtype, build) -> torch.Tensor:
         w = self.weight
+        if torch.compiler.is_compiling():  # inside a compiled graph weights are graph inputs: no cache
+            return build(w).to(dtype)
         if torch.is_grad_enabled() and w.requires_grad:
             return build(w).to(dtype)
         cache = self.__dict__.setdefault("_mat_cache", {})
@@ -262,6 +264,9 @@ class Conv1dBlock(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         n = self.norm
+        if torch.compiler.is_compiling():
+            # torch.compile fuses the plain ops itself (and differentiates them); same float32 output
+            return F.mish(n(self.conv(x)))
         return group_norm_mish(self.conv(x), n.weight, n.bias, n.num_groups, n.eps)
 
 

@@ -17,7 +17,9 @@ CUDA. All tensors follow the device of the denoiser's parameters.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable, Mapping
+from typing import Any
 from dataclasses import dataclass, field
 
 import torch
@@ -71,6 +73,12 @@ class GuidedSampler:
         self._coef = {k: (sab[k], 1.0 - ab[k], schedule.betas.tolist()[k], schedule.sqrt_alphas.tolist()[k],
                           schedule.posterior_std.tolist()[k]) for k in self.steps}
         self._levels = {k: torch.full((1,), float(k), device=self.device) for k in [*self.steps, 0]}
+        self._step_fn: Callable | None = None  # the compiled step; None: eager
+        self.compile_failed = False  # set when torch.compile failed and sampling runs eager
+        if self.guidance.compile:
+            self._step_fn = torch.compile(self._step, dynamic=False)
+            self._coef_t = {k: torch.tensor(c[:4] + (c[4] if k > 1 else 0.0,), device=self.device)
+                            for k, c in self._coef.items()}
 
     @classmethod
     def from_models(cls, prior: TrajectoryPrior, energies: "torch.nn.Module | None" = None,
@@ -99,10 +107,57 @@ class GuidedSampler:
 
     def guidance_grad(self, x: torch.Tensor, level: torch.Tensor) -> torch.Tensor:
         """h = -grad_x E(x, level), (N, H, C) float32."""
+        return self._guidance_grad_eager(x, level)
+
+    def _guidance_grad_eager(self, x: torch.Tensor, level: torch.Tensor) -> torch.Tensor:
         with torch.enable_grad(), self._autocast():
             xg = x.detach().requires_grad_(True)
             (g,) = torch.autograd.grad(self.total_energy(xg, level).sum(), xg)
         return -g.float()
+
+    def _guidance_grad_functional(self, x: torch.Tensor, level: torch.Tensor) -> torch.Tensor:
+        # torch.func.grad differentiates w.r.t. x only (weights stay constants), so the compiled
+        # backward computes no parameter gradients
+        def energy_sum(xx: torch.Tensor) -> torch.Tensor:
+            with self._autocast():
+                return self.total_energy(xx, level).sum()
+
+        return -torch.func.grad(energy_sum)(x).float()
+
+    def _step(self, x: torch.Tensor, level: torch.Tensor, known_ch: torch.Tensor, free: torch.Tensor,
+              coef: tuple, noise: torch.Tensor | None, first_obs: torch.Tensor | None) -> torch.Tensor:
+        """One reverse step k -> k-1 (coef = sqrt(abar), 1 - abar, beta, sqrt(alpha), sigma)."""
+        sab, one_m_ab, beta, sqrt_a, sigma = coef
+        g = self.guidance
+        with self._autocast():
+            x0 = self.denoise(x, level, known_ch).float()
+        score = (sab * x0 - x) / one_m_ab
+        if self.active:
+            grad = self._guidance_grad_functional(x, level) if torch.compiler.is_compiling() else self._guidance_grad_eager(x, level)
+            gd = g.guidance_scale * grad * free
+            if g.guidance_clip is not None:
+                s_norm = (score * free).flatten(1).norm(dim=1)
+                g_norm = gd.flatten(1).norm(dim=1)
+                factor = (g.guidance_clip * s_norm / g_norm.clamp_min(1e-12)).clamp(max=1.0)
+                gd = gd * factor[:, None, None]
+            score = score + gd
+        x = (x + beta * score) / sqrt_a
+        if noise is not None:
+            x = x + sigma * noise
+        if first_obs is not None:
+            x[:, 0, : self.obs_dim] = first_obs
+        return x
+
+    def _compiled_step(self, *args: Any) -> torch.Tensor:
+        """The compiled step; if compilation fails, warn once and sample eagerly from then on."""
+        try:
+            return self._step_fn(*args)
+        except Exception as exc:  # inductor needs a C++ compiler; never lose a run over it
+            warnings.warn(f"GuidedSampler: torch.compile failed ({type(exc).__name__}: {exc}); sampling in eager mode",
+                          RuntimeWarning, stacklevel=3)
+            self.compile_failed = True
+            self._step_fn = None
+            return self._step(*args)
 
     @torch.no_grad()
     def evaluate_energies(self, x: torch.Tensor, k: int = 0) -> dict[str, torch.Tensor]:
@@ -146,27 +201,17 @@ class GuidedSampler:
             known_ch[:, 0] = 1.0
             free[:, 0, :od] = 0.0
             x[:, 0, :od] = first_obs
-        guided = bool(self.active)
-        clip = g.guidance_clip
-        for k in self.steps:
-            sab, one_m_ab, beta, sqrt_a, sigma = self._coef[k]
-            level = self._levels[k]
-            with self._autocast():
-                x0 = self.denoise(x, level, known_ch).float()
-            score = (sab * x0 - x) / one_m_ab
-            if guided:
-                gd = g.guidance_scale * self.guidance_grad(x, level) * free
-                if clip is not None:
-                    s_norm = (score * free).flatten(1).norm(dim=1)
-                    g_norm = gd.flatten(1).norm(dim=1)
-                    factor = (clip * s_norm / g_norm.clamp_min(1e-12)).clamp(max=1.0)
-                    gd = gd * factor[:, None, None]
-                score = score + gd
-            x = (x + beta * score) / sqrt_a
-            if k > 1:
-                x = x + sigma * torch.randn((n, H, C), generator=generator, device=dev)
-            if cond:
-                x[:, 0, :od] = first_obs
+        fo = first_obs if cond else None
+        if self._step_fn is None:
+            for k in self.steps:
+                noise = torch.randn((n, H, C), generator=generator, device=dev) if k > 1 else None
+                x = self._step(x, self._levels[k], known_ch, free, self._coef[k], noise, fo)
+        else:
+            # compiled: the step's scalars travel as one tensor (no recompilation per step)
+            zeros = torch.zeros((n, H, C), device=dev)
+            for k in self.steps:
+                noise = torch.randn((n, H, C), generator=generator, device=dev) if k > 1 else zeros
+                x = self._compiled_step(x, self._levels[k], known_ch, free, self._coef_t[k], noise, fo)
         out = SampleOutput(x)
         if return_energies:
             out.energies = self.evaluate_energies(x, 0)

@@ -134,3 +134,24 @@ def test_receding_horizon_executes_the_plan_then_replans(planner, tmp_path):
     assert CEDGEPlanner.load(str(tmp_path / "rh")).replan_every == 2
     with pytest.raises(ValueError, match="replan_every"):
         CEDGEPlanner(p.prior, p.energies, p.guidance, p.action_space, replan_every=5)
+
+
+def test_compiled_sampler_draws_the_eager_samples(planner):
+    """GuidanceConfig(compile=True) changes speed, not the samples: same seed, same trajectories."""
+    import dataclasses
+    import shutil
+
+    from cedge_agent.sampler import GuidedSampler
+
+    p, _, src = planner
+    first = p.prior.normalizer.normalize(torch.as_tensor(src["observations"][:5], dtype=torch.float32))
+    out = {}
+    for compiled in (False, True):
+        g = dataclasses.replace(p.guidance, compile=compiled)
+        sampler = GuidedSampler.from_models(p.prior, p.energies, g)
+        gen = torch.Generator().manual_seed(7)
+        out[compiled] = sampler.sample(first_obs=first, generator=gen).trajectories
+        if compiled and (shutil.which("g++") or shutil.which("c++")):
+            assert not sampler.compile_failed
+    torch.testing.assert_close(out[True], out[False], rtol=1e-4, atol=1e-4)
+    assert torch.equal(out[True][:, 0, : p.prior.obs_dim], first)  # inpainting still exact
