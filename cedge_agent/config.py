@@ -111,6 +111,11 @@ class GuidanceConfig:
     guidance_scale: float = 1.0  # rho_k, constant over k
     guidance_clip: float | None = 1.0
     temperature: float = 0.5  # scales the initial noise tau_T only
+    # E3's gradient reaches the actions only (False) or also the states (True). Measured on
+    # HalfCheetah-gravity-0.5 (benchmarks/guidance_sweep.py): through the states it drags them to
+    # where the behaviour policy is most peaked, off the data manifold (target-dynamics RMSE of
+    # generated transitions 2.8 vs 0.72 unguided); on the actions only it stays at 0.74-0.82.
+    policy_state_grad: bool = False
     n_candidates: int = 64
     dtype: Literal["float32", "bfloat16"] = "float32"  # autocast dtype of the networks
     # torch.compile the denoiser call and the guidance gradient (inductor fuses the elementwise work

@@ -87,7 +87,11 @@ class ReturnEnergy(nn.Module):
 
 
 class PolicyEnergy(nn.Module):
-    """E3(x) = -sum_t log pi(a_t | s_t) with a Gaussian behaviour policy."""
+    """E3(x) = -sum_t log pi(a_t | s_t) with a Gaussian behaviour policy.
+
+    ``state_grad=False`` stops the gradient at the states, so guidance by E3 moves actions only
+    (toward behaviour-like actions in the current states); see GuidanceConfig.policy_state_grad.
+    """
 
     def __init__(self, obs_dim: int, act_dim: int, hidden: int = 256, min_log_std: float = -5.0,
                  max_log_std: float = 2.0) -> None:
@@ -95,8 +99,9 @@ class PolicyEnergy(nn.Module):
         self.obs_dim = obs_dim
         self.policy = GaussianPolicy(obs_dim, act_dim, hidden, min_log_std, max_log_std)
 
-    def forward(self, x: torch.Tensor, k: torch.Tensor | None = None) -> torch.Tensor:
-        return -self.policy.log_prob(x[..., : self.obs_dim], x[..., self.obs_dim :]).float().sum(-1)
+    def forward(self, x: torch.Tensor, k: torch.Tensor | None = None, state_grad: bool = True) -> torch.Tensor:
+        s = x[..., : self.obs_dim]
+        return -self.policy.log_prob(s if state_grad else s.detach(), x[..., self.obs_dim :]).float().sum(-1)
 
 
 class EnergySet(nn.Module):

@@ -17,6 +17,7 @@ CUDA. All tensors follow the device of the denoiser's parameters.
 
 from __future__ import annotations
 
+import functools
 import warnings
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -91,7 +92,8 @@ class GuidedSampler:
             terms = {
                 "domain": (g.lambda_domain if g.use_domain else 0.0, energies.domain),
                 "return": (g.lambda_return if g.use_return else 0.0, energies.ret),
-                "policy": (g.lambda_policy if g.use_policy else 0.0, energies.policy),
+                "policy": (g.lambda_policy if g.use_policy else 0.0,
+                           functools.partial(energies.policy, state_grad=g.policy_state_grad)),
             }
         return cls(prior.denoise, prior.schedule(), prior.horizon, prior.obs_dim, prior.act_dim, terms, g, prior.device)
 

@@ -213,3 +213,21 @@ def test_default_return_width_leaves_the_config_json_and_energy_metadata_unchang
     assert CEDGEConfig.from_dict(make_config("cpu").to_dict()) == make_config("cpu")
     prior = TrajectoryPrior(cfg.prior, 17, 6, GaussianNormalizer(torch.zeros(17), torch.ones(17)))
     assert "return_base_channels" not in EnergySet(cfg.energy, prior).metadata()["config"]
+
+
+def test_policy_energy_can_guide_actions_only():
+    """state_grad=False: zero gradient on the states, the same gradient on the actions, same value."""
+    from cedge_agent.energies import PolicyEnergy
+
+    torch.manual_seed(0)
+    e3 = PolicyEnergy(5, 3, hidden=16)
+    x = torch.randn(4, 6, 8, requires_grad=True)
+    (g_full,) = torch.autograd.grad(e3(x).sum(), x)
+    (g_act,) = torch.autograd.grad(e3(x, state_grad=False).sum(), x)
+    torch.testing.assert_close(e3(x, state_grad=False), e3(x))
+    assert torch.count_nonzero(g_act[..., :5]) == 0 and torch.count_nonzero(g_full[..., :5]) > 0
+    torch.testing.assert_close(g_act[..., 5:], g_full[..., 5:])
+    # the compiled sampler differentiates with torch.func.grad: the stop-gradient holds there too
+    g_func = torch.func.grad(lambda xx: e3(xx, state_grad=False).sum())(x.detach())
+    torch.testing.assert_close(g_func, g_act)
+    assert GuidanceConfig().policy_state_grad is False
