@@ -198,7 +198,9 @@ def make_config(preset: str = "paper", robot: str = "HalfCheetah", seed: int = 0
     horizon, mults = ROBOT_ARCH[robot]
     prior = PriorConfig(horizon=horizon, dim_mults=mults)
     energy = EnergyConfig()
-    guidance = GuidanceConfig()
+    # compiled sampling: ~2x on CPU (benchmarks/bench_sampler.py) for ~1 minute of compilation per
+    # batch size, paid back within a few planner decisions or generation batches
+    guidance = GuidanceConfig(compile=preset in ("paper", "cpu"))
     if preset == "cpu":
         # Measured on the loaded 2-core box with torch.set_num_threads(1): 0.105 s per prior step and
         # 0.059 s per energy step (HalfCheetah, batch 64): 8k + 6k steps ~ 20 min in total.

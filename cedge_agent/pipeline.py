@@ -119,7 +119,8 @@ def preset_config(preset: str, task: str, seed: int = 0) -> PipelineConfig:
             prior=dataclasses.replace(cedge.prior, steps=1_500, log_every=50, ckpt_every=500),
             energy=dataclasses.replace(cedge.energy, steps=1_500, log_every=50, ckpt_every=500),
             # float32: at 16 candidates the sampler is bound by per-op overhead, where bf16 casts cost more
-            guidance=dataclasses.replace(cedge.guidance, n_candidates=16, dtype="float32"),
+            # eager: at this budget a compilation (~1 min) costs more than it saves
+            guidance=dataclasses.replace(cedge.guidance, n_candidates=16, dtype="float32", compile=False),
         )
         return PipelineConfig(
             data=DataConfig(source_transitions=100_000, target_transitions=5_000, target_finetune_steps=0),

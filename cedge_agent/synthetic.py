@@ -275,7 +275,9 @@ def generate_synthetic(
     horizon = None
     while generated < config.budget_transitions:
         remaining = config.budget_transitions - generated
-        n = config.batch_segments if horizon is None else min(config.batch_segments, math.ceil(remaining / (horizon - 1)))
+        # every call draws a full batch (a compiled sampler then never recompiles for a last, smaller
+        # batch); the segments beyond the budget are dropped
+        n = config.batch_segments
         o, a = sample_fn(n, config.seed + batch_i)
         o, a = np.asarray(o, np.float32), np.asarray(a, np.float32)
         if o.ndim != 3 or a.ndim != 3 or o.shape[:2] != a.shape[:2] or o.shape[0] != n:
@@ -283,6 +285,8 @@ def generate_synthetic(
         horizon = o.shape[1]
         if horizon < 2:
             raise ValueError(f"sample_fn returned segments of H={horizon}; transitions need H >= 2")
+        n = min(n, math.ceil(remaining / (horizon - 1)))
+        o, a = o[:n], a[:n]
         finite = np.isfinite(o).all((1, 2)) & np.isfinite(a).all((1, 2))
         n_nonfinite += int((~finite).sum())
         o, a = o[finite], a[finite]
@@ -437,7 +441,8 @@ def sampler_fns(
 
     g = guidance or GuidanceConfig()
     guided = GuidedSampler.from_models(prior, energies, g)
-    unguided = GuidedSampler.from_models(prior, None, g)
+    # the unguided sampler only feeds the one-off quality report: never worth a compilation
+    unguided = GuidedSampler.from_models(prior, None, dataclasses.replace(g, compile=False))
     norm = prior.normalizer.to(prior.device)
     od = prior.obs_dim
     low = torch.as_tensor(np.broadcast_to(np.asarray(action_low, np.float32), (prior.act_dim,)).copy(), device=prior.device)

@@ -119,8 +119,9 @@ def test_generation_pipeline_writes_dataset_with_quality(tmp_path):
         target, sample_fn, energy_fn, lambda s, a, s2: s2[:, 8] - 0.1 * np.square(a).sum(1), cfg,
         out_path=str(tmp_path / "syn.hdf5"), source_data=src, progress=False, verbose=False,
     )
-    assert sum(calls) * (h - 1) >= 120 and calls[-1] <= 16
-    n_seg = sum(calls)
+    # full batches only (a compiled sampler never sees a new batch size); the excess is dropped
+    assert calls == [16, 16, 16]
+    n_seg = 120 // (h - 1)
     assert meta["stats"]["n_segments_kept"] == n_kept(n_kept(n_seg, 0.5), 0.5)
     assert arrays["observations"].shape == (meta["stats"]["n_segments_kept"] * (h - 1), 17)
     assert arrays["actions"].shape[1] == 6 and arrays["rewards"].shape == (len(arrays["observations"]),)
