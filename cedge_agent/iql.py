@@ -478,8 +478,12 @@ class IQL:
 
     @classmethod
     def from_state_dict(cls, state: Mapping[str, Any], device: str | torch.device = "cpu") -> IQL:
-        if state.get("format") != CHECKPOINT_FORMAT:
-            raise ValueError(f"not an IQL checkpoint (format {state.get('format')!r}, expected {CHECKPOINT_FORMAT!r})")
+        fmt = state.get("format")
+        if isinstance(fmt, str) and fmt.startswith("cedge-iql-") and fmt != CHECKPOINT_FORMAT:
+            raise ValueError(f"IQL checkpoint of format {fmt!r}, written by another version of cedge_agent "
+                             f"(this one reads {CHECKPOINT_FORMAT!r}); retrain, or load it with the version that wrote it")
+        if fmt != CHECKPOINT_FORMAT:
+            raise ValueError(f"not an IQL checkpoint (format {fmt!r}, expected {CHECKPOINT_FORMAT!r})")
         learner = cls(
             int(state["obs_dim"]),
             int(state["act_dim"]),

@@ -206,3 +206,15 @@ def test_compiled_update_follows_eager(tmp_path):
         torch.testing.assert_close(p_eager, p_comp, rtol=1e-4, atol=1e-5)
     if shutil.which("g++") or shutil.which("c++"):
         assert not learners[1].compile_failed  # it really ran compiled (no eager fallback)
+
+
+def test_checkpoint_of_another_format_is_refused_by_name(tmp_path):
+    learner = IQL(3, 2, IQLConfig(hidden_dim=8))
+    state = learner.state_dict()
+    for fmt, expected in (("cedge-iql-v1", "another version"), ("something-else", "not an IQL checkpoint")):
+        state["format"] = fmt
+        with pytest.raises(ValueError, match=expected):
+            IQL.from_state_dict(state)
+    state["format"] = learner.state_dict()["format"]
+    again = IQL.from_state_dict(state)
+    torch.testing.assert_close(again.q.member_state(1)["4.weight"], learner.q.member_state(1)["4.weight"])
