@@ -130,12 +130,14 @@ def test_bfloat16_samples_match_float32_within_tolerance(trained):
     prior, es = trained["prior"], trained["energies"]
     first = prior.normalizer.normalize(torch.as_tensor(trained["src"]["observations"][:64]))
     outs = {}
-    for dt in ("float32", "bfloat16"):
-        s = GuidedSampler.from_models(prior, es, GuidanceConfig(dtype=dt))
-        outs[dt] = s.sample(first_obs=first, generator=torch.Generator().manual_seed(0)).trajectories
-    diff = (outs["bfloat16"] - outs["float32"]).abs()
-    assert diff[:, 0, 17:].max() < BF16_TOL, diff[:, 0, 17:].max()
-    assert diff.mean() < BF16_TOL / 2, diff.mean()
+    # the cpu preset samples in bfloat16 through the compiled step: hold that one to the tolerance too
+    for dt, compiled in (("float32", False), ("bfloat16", False), ("bfloat16", True)):
+        s = GuidedSampler.from_models(prior, es, GuidanceConfig(dtype=dt, compile=compiled))
+        outs[dt, compiled] = s.sample(first_obs=first, generator=torch.Generator().manual_seed(0)).trajectories
+    for compiled in (False, True):
+        diff = (outs["bfloat16", compiled] - outs["float32", False]).abs()
+        assert diff[:, 0, 17:].max() < BF16_TOL, (compiled, diff[:, 0, 17:].max())
+        assert diff.mean() < BF16_TOL / 2, (compiled, diff.mean())
 
 
 @pytest.mark.parametrize("length,channels", [(1, 16), (2, 32), (5, 16)])
