@@ -478,12 +478,7 @@ class IQL:
 
     @classmethod
     def from_state_dict(cls, state: Mapping[str, Any], device: str | torch.device = "cpu") -> IQL:
-        fmt = state.get("format")
-        if isinstance(fmt, str) and fmt.startswith("cedge-iql-") and fmt != CHECKPOINT_FORMAT:
-            raise ValueError(f"IQL checkpoint of format {fmt!r}, written by another version of cedge_agent "
-                             f"(this one reads {CHECKPOINT_FORMAT!r}); retrain, or load it with the version that wrote it")
-        if fmt != CHECKPOINT_FORMAT:
-            raise ValueError(f"not an IQL checkpoint (format {fmt!r}, expected {CHECKPOINT_FORMAT!r})")
+        _check_format(state.get("format"), "state")
         learner = cls(
             int(state["obs_dim"]),
             int(state["act_dim"]),
@@ -520,13 +515,21 @@ def _atomic_torch_save(obj: Any, path: str | os.PathLike) -> Path:
     return Path(atomic_write(path, lambda tmp: torch.save(obj, tmp)))
 
 
+def _check_format(fmt: Any, where: str) -> None:
+    """Refuse anything but this version's checkpoint format, saying which case it is."""
+    if isinstance(fmt, str) and fmt.startswith("cedge-iql-") and fmt != CHECKPOINT_FORMAT:
+        raise ValueError(f"{where}: IQL checkpoint of format {fmt!r}, written by another version of cedge_agent "
+                         f"(this one reads {CHECKPOINT_FORMAT!r}); retrain, or load it with the version that wrote it")
+    if fmt != CHECKPOINT_FORMAT:
+        raise ValueError(f"{where}: not an IQL checkpoint (format {fmt!r}, expected {CHECKPOINT_FORMAT!r})")
+
+
 def _load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"IQL checkpoint {str(path)!r} does not exist")
     state = torch.load(path, map_location="cpu", weights_only=True)
-    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{str(path)!r} is not an IQL checkpoint (expected format {CHECKPOINT_FORMAT!r})")
+    _check_format(state.get("format") if isinstance(state, dict) else None, repr(str(path)))
     for group in ("actor", "q", "v", "q_target"):
         for name, t in state[group].items():
             if not torch.isfinite(t).all():

@@ -152,6 +152,8 @@ class GuidedSampler:
 
     def _compiled_step(self, *args: Any) -> torch.Tensor:
         """The compiled step; if compilation fails, warn once and sample eagerly from then on."""
+        if self._step_fn is None:  # an earlier step of this call already fell back
+            return self._step(*args)
         try:
             return self._step_fn(*args)
         except Exception as exc:  # inductor needs a C++ compiler; never lose a run over it

@@ -155,3 +155,28 @@ def test_compiled_sampler_draws_the_eager_samples(planner):
             assert not sampler.compile_failed
     torch.testing.assert_close(out[True], out[False], rtol=1e-4, atol=1e-4)
     assert torch.equal(out[True][:, 0, : p.prior.obs_dim], first)  # inpainting still exact
+
+
+def test_failed_compilation_falls_back_to_eager_once(planner):
+    """A compiled step that cannot be built: one warning, then the eager samples, then eager for good."""
+    import dataclasses
+    import warnings
+
+    from cedge_agent.sampler import GuidedSampler
+
+    p, _, src = planner
+    first = p.prior.normalizer.normalize(torch.as_tensor(src["observations"][:3], dtype=torch.float32))
+    eager = GuidedSampler.from_models(p.prior, p.energies, p.guidance)
+    broken = GuidedSampler.from_models(p.prior, p.energies, dataclasses.replace(p.guidance, compile=True))
+
+    def no_compiler(*args):
+        raise RuntimeError("no C++ compiler")
+
+    broken._step_fn = no_compiler
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        got = broken.sample(first_obs=first, generator=torch.Generator().manual_seed(5)).trajectories
+    want = eager.sample(first_obs=first, generator=torch.Generator().manual_seed(5)).trajectories
+    assert [str(w.message).count("no C++ compiler") for w in caught if w.category is RuntimeWarning] == [1]
+    assert broken.compile_failed and broken._step_fn is None
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)

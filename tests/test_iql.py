@@ -215,6 +215,11 @@ def test_checkpoint_of_another_format_is_refused_by_name(tmp_path):
         state["format"] = fmt
         with pytest.raises(ValueError, match=expected):
             IQL.from_state_dict(state)
+    # and through the file loader, which resume uses
+    state["format"] = "cedge-iql-v1"
+    torch.save(state, tmp_path / "old.pt")
+    with pytest.raises(ValueError, match="another version"):
+        IQL.load(tmp_path / "old.pt")
     state["format"] = learner.state_dict()["format"]
     again = IQL.from_state_dict(state)
     torch.testing.assert_close(again.q.member_state(1)["4.weight"], learner.q.member_state(1)["4.weight"])
