@@ -20,8 +20,8 @@ from __future__ import annotations
 import functools
 import warnings
 from collections.abc import Callable, Mapping
-from typing import Any
 from dataclasses import dataclass, field
+from typing import Any
 
 import torch
 
@@ -108,10 +108,7 @@ class GuidedSampler:
         return e
 
     def guidance_grad(self, x: torch.Tensor, level: torch.Tensor) -> torch.Tensor:
-        """h = -grad_x E(x, level), (N, H, C) float32."""
-        return self._guidance_grad_eager(x, level)
-
-    def _guidance_grad_eager(self, x: torch.Tensor, level: torch.Tensor) -> torch.Tensor:
+        """h = -grad_x E(x, level), (N, H, C) float32 (autograd; the compiled step uses torch.func)."""
         with torch.enable_grad(), self._autocast():
             xg = x.detach().requires_grad_(True)
             (g,) = torch.autograd.grad(self.total_energy(xg, level).sum(), xg)
@@ -135,7 +132,7 @@ class GuidedSampler:
             x0 = self.denoise(x, level, known_ch).float()
         score = (sab * x0 - x) / one_m_ab
         if self.active:
-            grad = self._guidance_grad_functional(x, level) if torch.compiler.is_compiling() else self._guidance_grad_eager(x, level)
+            grad = self._guidance_grad_functional(x, level) if torch.compiler.is_compiling() else self.guidance_grad(x, level)
             gd = g.guidance_scale * grad * free
             if g.guidance_clip is not None:
                 s_norm = (score * free).flatten(1).norm(dim=1)
@@ -205,17 +202,16 @@ class GuidedSampler:
             known_ch[:, 0] = 1.0
             free[:, 0, :od] = 0.0
             x[:, 0, :od] = first_obs
-        fo = first_obs if cond else None
         if self._step_fn is None:
             for k in self.steps:
                 noise = torch.randn((n, H, C), generator=generator, device=dev) if k > 1 else None
-                x = self._step(x, self._levels[k], known_ch, free, self._coef[k], noise, fo)
+                x = self._step(x, self._levels[k], known_ch, free, self._coef[k], noise, first_obs)
         else:
             # compiled: the step's scalars travel as one tensor (no recompilation per step)
             zeros = torch.zeros((n, H, C), device=dev)
             for k in self.steps:
                 noise = torch.randn((n, H, C), generator=generator, device=dev) if k > 1 else zeros
-                x = self._compiled_step(x, self._levels[k], known_ch, free, self._coef_t[k], noise, fo)
+                x = self._compiled_step(x, self._levels[k], known_ch, free, self._coef_t[k], noise, first_obs)
         out = SampleOutput(x)
         if return_energies:
             out.energies = self.evaluate_energies(x, 0)
