@@ -1,11 +1,12 @@
 """Collection throughput (transitions/s) and SAC fine-tuning rate (steps/s) on this machine.
 
-    python benchmarks/bench_collect.py                    # all robots, 16 envs, 30,000 transitions
+    python benchmarks/bench_collect.py                    # all robots, 16 envs, 1 and 2 workers, 60,000 transitions
     python benchmarks/bench_collect.py --robots Hopper --n-envs 8 16 32 --transitions 50000
 
 Uses the shipped medium policy of a robot where one exists, else a freshly initialised SAC of the
 same architecture (same forward cost; a random-weights Hopper falls sooner, so it resets more
-often than a medium one). Target: >= 5,000 transitions/s on 2 cores. The fine-tuning rate fixes
+often than a medium one). Each rate includes starting the worker processes and gathering their
+episodes. Target: >= 5,000 transitions/s on 2 cores. The fine-tuning rate fixes
 the default number of fine-tune steps (one target <= 10 minutes).
 """
 
@@ -53,7 +54,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--robots", nargs="+", default=list(B.ROBOTS))
     parser.add_argument("--n-envs", nargs="+", type=int, default=[16])
-    parser.add_argument("--transitions", type=int, default=30_000)
+    parser.add_argument("--workers", nargs="+", type=int, default=[1, 2])
+    parser.add_argument("--transitions", type=int, default=60_000)
     parser.add_argument("--finetune-steps", type=int, default=300, help="0 skips the fine-tuning measurement")
     parser.add_argument("--threads", type=int, default=1, help="torch threads for fine-tuning (the CLI's default)")
     args = parser.parse_args()
@@ -62,18 +64,21 @@ def main() -> None:
     for robot in args.robots:
         model, what = policy_for(robot)
         for n_envs in args.n_envs:
-            actor = BatchedActor(model, seed=0)
-            rollout(actor, f"{robot}-source", 2 * n_envs, n_envs=n_envs, progress=False)  # warm-up
-            started = time.perf_counter()
-            arrays, stats = rollout(actor, f"{robot}-source", args.transitions, n_envs=n_envs, seed=0, progress=False)
-            wall = time.perf_counter() - started
-            n = len(arrays["rewards"])
-            envs_only = _env_only_rate(robot, n_envs, args.transitions // 3)
-            print(
-                f"source {robot:11s} n_envs={n_envs:3d}: {n / wall:8.0f} transitions/s "
-                f"({n} in {wall:.2f} s, {len(stats['returns'])} finished episodes; {what}); "
-                f"env stepping alone {envs_only:.0f}/s"
-            )
+            envs_only = _env_only_rate(robot, n_envs, args.transitions // 6)
+            print(f"source {robot:11s} n_envs={n_envs:3d}: env stepping alone, one process {envs_only:.0f}/s ({what})")
+            for workers in args.workers:
+                actor = BatchedActor(model, seed=0)
+                rollout(actor, f"{robot}-source", 2 * n_envs, n_envs=n_envs, progress=False)  # warm-up
+                started = time.perf_counter()
+                arrays, stats = rollout(
+                    actor, f"{robot}-source", args.transitions, n_envs=n_envs, seed=0, progress=False, workers=workers
+                )
+                wall = time.perf_counter() - started
+                n = len(arrays["rewards"])
+                print(
+                    f"source {robot:11s} n_envs={n_envs:3d} workers={workers}: {n / wall:8.0f} transitions/s "
+                    f"({n} in {wall:.2f} s, {len(stats['returns'])} finished episodes)"
+                )
     if args.finetune_steps:
         robot = args.robots[0]
         task = next((t for t in gymnasium.registry if t.startswith(f"{robot}-gravity")), f"{robot}-source")

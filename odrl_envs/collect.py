@@ -61,7 +61,9 @@ def _source(args) -> int:
     torch.set_num_threads(args.threads)
     path = args.out or dataset_path(args.robot, "source", args.transitions, args.seed)
     _check_out(path, args.overwrite)
-    ds = collect_source(args.robot, args.transitions, seed=args.seed, n_envs=args.n_envs, policy_dir=args.policy_dir)
+    ds = collect_source(
+        args.robot, args.transitions, seed=args.seed, n_envs=args.n_envs, policy_dir=args.policy_dir, workers=args.workers
+    )
     meta = write_dataset(path, ds, ds.metadata)
     _report(path, meta)
     return 0
@@ -84,6 +86,7 @@ def _target(args) -> int:
         seed=args.seed,
         n_envs=args.n_envs,
         policy_dir=args.policy_dir,
+        workers=args.workers,
     )
     meta = write_dataset(path, ds, ds.metadata)
     _report(path, meta)
@@ -116,6 +119,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default=None, help="output hdf5 (default: the data store's file)")
     s.add_argument("--overwrite", action="store_true", help="replace an existing output file")
     s.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    s.add_argument(
+        "--workers", type=int, default=None,
+        help="processes stepping the envs (default: one per core from 20,000 transitions; the data do not depend on it)",
+    )
     s.set_defaults(func=_source)
 
     t = sub.add_parser("target", help="fine-tune the medium policy in a target world, then collect there")
@@ -131,6 +138,10 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--out", default=None, help="output hdf5 (default: the data store's file)")
     t.add_argument("--overwrite", action="store_true", help="replace an existing output file")
     t.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    t.add_argument(
+        "--workers", type=int, default=None,
+        help="processes stepping the envs (default: one per core from 20,000 transitions; the data do not depend on it)",
+    )
     t.set_defaults(func=_target)
     return parser
 

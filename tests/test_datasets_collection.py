@@ -104,6 +104,38 @@ def test_budget_cut_mid_episode_is_marked_timeout():
     assert arrays["timeouts"].sum() == stats["n_cut_episodes"]  # no time limit reached in 333 steps
 
 
+def test_worker_processes_collect_exactly_what_one_process_does():
+    # Hopper falls often, so episodes end at different steps in different workers; three workers
+    # over seven envs split them unevenly. The merged data and the actor's generator afterwards
+    # must equal the single-process ones bit for bit.
+    model, _ = B.load_behaviour_policy("Hopper")
+    one_actor, many_actor = BatchedActor(model, seed=5), BatchedActor(model, seed=5)
+    one, one_stats = rollout(one_actor, "Hopper-source", 6_001, n_envs=7, seed=2, progress=False, workers=1)
+    many, many_stats = rollout(many_actor, "Hopper-source", 6_001, n_envs=7, seed=2, progress=False, workers=3)
+    assert one["terminals"].sum() >= 3  # the world ended episodes inside the budget
+    for key in one:
+        np.testing.assert_array_equal(many[key], one[key])
+    np.testing.assert_array_equal(many_stats["returns"], one_stats["returns"])
+    assert many_stats["n_cut_episodes"] == one_stats["n_cut_episodes"]
+    assert np.array_equal(many_actor.generator.get_state().numpy(), one_actor.generator.get_state().numpy())
+
+
+def test_a_failing_worker_is_reported_with_its_error():
+    def broken_policy(obs):
+        raise ValueError("policy exploded")
+
+    with pytest.raises(RuntimeError, match="collection worker for Hopper-source failed(.|\n)*policy exploded"):
+        rollout(broken_policy, "Hopper-source", 100, n_envs=2, progress=False, workers=2)
+
+
+def test_default_workers_use_one_process_for_small_collections():
+    from odrl_envs.datasets.collection import PARALLEL_MIN_TRANSITIONS, default_workers
+
+    assert default_workers(5_000, 8) == 1
+    assert default_workers(PARALLEL_MIN_TRANSITIONS, 1) == 1  # never more workers than envs
+    assert 1 <= default_workers(1_000_000, 16) <= 16
+
+
 @pytest.mark.skipif("HalfCheetah-gravity-0.5" not in gymnasium.registry, reason="target worlds not registered")
 def test_target_collection_without_finetuning_acts_in_the_target_world(policy_dir):
     ds = collect_target("HalfCheetah-gravity-0.5", 1_000, finetune_steps=0, seed=0, policy_dir=policy_dir, progress=False)

@@ -11,6 +11,9 @@ reached, the episodes still running are appended (env order) and cut so that exa
 ``n_transitions`` remain; the last transition of every cut episode is marked as a **timeout** so
 every episode ends with a flag. Return statistics in the metadata are over the episodes that the
 world itself ended (terminated or hit its 1,000-step limit); where none did, over the cut ones.
+
+Large collections split the envs over worker processes (one per core) without changing the data
+(see :func:`rollout`).
 """
 
 from __future__ import annotations
@@ -38,6 +41,8 @@ DEFAULT_FINETUNE_STEPS = 15_000
 DEFAULT_FINETUNE_WARMUP = 2_000
 DEFAULT_SOURCE_ENVS = 16
 MAX_TARGET_ENVS = 8
+# Below this many transitions one process collects (a worker's start-up would not pay off).
+PARALLEL_MIN_TRANSITIONS = 20_000
 
 
 def robot_of(task: str) -> str:
@@ -79,6 +84,21 @@ class BatchedActor:
         return (self.low + 0.5 * (a + 1.0) * (self.high - self.low)).astype(np.float32)
 
 
+def default_workers(n_transitions: int, n_envs: int) -> int:
+    """Worker processes for a collection: one per available core for large budgets, else 1.
+
+    Each worker steps its share of the envs; below ``PARALLEL_MIN_TRANSITIONS`` the start-up
+    of a process costs more than it saves.
+    """
+    if n_transitions < PARALLEL_MIN_TRANSITIONS:
+        return 1
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cores = os.cpu_count() or 1
+    return max(1, min(cores, n_envs))
+
+
 def rollout(
     policy: Callable[[np.ndarray], np.ndarray],
     env_id: str,
@@ -87,6 +107,7 @@ def rollout(
     seed: int = 0,
     progress: bool = True,
     desc: str | None = None,
+    workers: int = 1,
 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """Roll ``policy`` out in ``n_envs`` copies of ``env_id`` until ``n_transitions`` are stored.
 
@@ -94,95 +115,216 @@ def rollout(
     result is a function of (policy, env_id, n_transitions, n_envs, seed). Returns the
     D4RL-layout arrays (see the module docstring for the order and the budget cut) and stats:
     ``returns`` / ``lengths`` of the episodes the world ended, ``n_cut_episodes``, ``wall_s``.
+
+    ``workers > 1`` splits the envs over that many processes (each steps its share on its own
+    core). The result does not depend on ``workers``: all envs step in lockstep for
+    ``ceil(n_transitions / n_envs)`` steps, and every worker calls ``policy`` on a full
+    ``(n_envs, obs_dim)`` batch (its rows filled, the others zero) and keeps its rows, so a
+    row-wise policy with its own RNG (as :class:`BatchedActor`) draws the same noise for every
+    env as in one process. A :class:`BatchedActor`'s generator ends where one process leaves it.
     """
     if n_transitions < 1:
         raise ValueError(f"n_transitions must be >= 1, got {n_transitions}")
     if n_envs < 1:
         raise ValueError(f"n_envs must be >= 1, got {n_envs}")
-    envs = gymnasium.vector.SyncVectorEnv(
-        [lambda: gymnasium.make(env_id) for _ in range(n_envs)],
-        autoreset_mode=gymnasium.vector.AutoresetMode.SAME_STEP,
-    )
-    horizon = envs.envs[0].spec.max_episode_steps or MAX_EPISODE_STEPS
-    obs_dim = envs.single_observation_space.shape[0]
-    act_dim = envs.single_action_space.shape[0]
-    # Per-env buffers of the running episode; a finished episode is copied out in one slice.
-    buf = {
-        "observations": np.zeros((n_envs, horizon, obs_dim), np.float32),
-        "actions": np.zeros((n_envs, horizon, act_dim), np.float32),
-        "rewards": np.zeros((n_envs, horizon), np.float32),
-        "next_observations": np.zeros((n_envs, horizon, obs_dim), np.float32),
-        "terminals": np.zeros((n_envs, horizon), bool),
-    }
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    workers = min(workers, n_envs)
+    steps = math.ceil(n_transitions / n_envs)
+    started = time.perf_counter()
+    bar = tqdm(total=n_transitions, desc=desc or f"collect {env_id}", unit="tr", disable=not progress, mininterval=0.5)
     # Batches of a few rows: one torch thread is fastest, and extra threads stall on busy cores.
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        return _rollout_loop(policy, envs, env_id, n_transitions, seed, buf, progress, desc)
+        if workers == 1:
+            share = _run_envs(policy, env_id, 0, n_envs, n_envs, steps, seed, bar.update)
+            shares = [share]
+        else:
+            shares = _run_in_workers(policy, env_id, n_envs, steps, seed, workers, bar)
     finally:
         torch.set_num_threads(threads)
-        envs.close()
+        bar.close()
+    if isinstance(policy, BatchedActor) and workers > 1:
+        policy.generator.set_state(torch.from_numpy(shares[0]["generator_state"]))
+    arrays, stats = _assemble(shares, n_transitions)
+    stats["wall_s"] = time.perf_counter() - started
+    return arrays, stats
 
 
-def _rollout_loop(policy, envs, env_id, n_transitions, seed, buf, progress, desc):
-    n_envs = envs.num_envs
-    length = np.zeros(n_envs, np.int64)
-    rows = np.arange(n_envs)
-    finished: list[dict[str, np.ndarray]] = []
-    returns, lengths = [], []
-    n_finished = 0
+class _EnvGroup:
+    """``n`` copies of a world stepped one after another, reset in the step that ends an episode.
 
-    def take(i: int, truncated_at_end: bool) -> dict[str, np.ndarray]:
-        k = int(length[i])
-        ep = {key: arr[i, :k].copy() for key, arr in buf.items()}
-        ep["timeouts"] = np.zeros(k, bool)
-        ep["timeouts"][-1] = truncated_at_end and not ep["terminals"][-1]
-        return ep
+    What gymnasium's ``SyncVectorEnv`` does in ``SAME_STEP`` autoreset mode (env ``i`` first
+    reset with ``seed + i``, later resets continue its own RNG), without merging the per-env
+    info dicts, which costs more than a HalfCheetah physics step.
+    """
 
-    started = time.perf_counter()
-    obs, _ = envs.reset(seed=seed)
-    bar = tqdm(total=n_transitions, desc=desc or f"collect {env_id}", unit="tr", disable=not progress, mininterval=0.5)
-    while n_finished + int(length.sum()) < n_transitions:
-        actions = policy(obs)
-        next_obs, rewards, terminated, truncated, infos = envs.step(actions)
-        done = terminated | truncated
-        real_next = next_obs
-        if done.any():
-            real_next = next_obs.copy()
+    def __init__(self, env_id: str, n: int):
+        self.envs = [gymnasium.make(env_id) for _ in range(n)]
+
+    def reset(self, seed: int) -> tuple[np.ndarray, None]:
+        return np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(self.envs)]), None
+
+    def step(self, actions: np.ndarray):
+        """Returns (next obs after any reset, the step's own next obs, rewards, terminated, truncated)."""
+        n = len(self.envs)
+        obs, real_next = [None] * n, [None] * n
+        rewards = np.zeros(n)
+        terminated, truncated = np.zeros(n, bool), np.zeros(n, bool)
+        for i, env in enumerate(self.envs):
+            o, rewards[i], terminated[i], truncated[i], _ = env.step(actions[i])
+            real_next[i] = o
+            obs[i] = env.reset()[0] if terminated[i] or truncated[i] else o
+        return np.stack(obs), np.stack(real_next), rewards, terminated, truncated
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+
+def _run_envs(policy, env_id, lo, hi, n_envs, steps, seed, on_step) -> dict[str, Any]:
+    """Step envs ``lo..hi-1`` (of ``n_envs``) for ``steps`` steps; their finished and running episodes.
+
+    Returns ``finished``: (step, env, episode) in the order they ended, and ``running``:
+    (env, episode) for those still going, each episode a dict of D4RL arrays.
+    """
+    n = hi - lo
+    envs = _EnvGroup(env_id, n)
+    try:
+        horizon = envs.envs[0].spec.max_episode_steps or MAX_EPISODE_STEPS
+        obs_dim = envs.envs[0].observation_space.shape[0]
+        act_dim = envs.envs[0].action_space.shape[0]
+        # Per-env buffers of the running episode; a finished episode is copied out in one slice.
+        buf = {
+            "observations": np.zeros((n, horizon, obs_dim), np.float32),
+            "actions": np.zeros((n, horizon, act_dim), np.float32),
+            "rewards": np.zeros((n, horizon), np.float32),
+            "next_observations": np.zeros((n, horizon, obs_dim), np.float32),
+            "terminals": np.zeros((n, horizon), bool),
+        }
+        length = np.zeros(n, np.int64)
+        rows = np.arange(n)
+        full_obs = np.zeros((n_envs, obs_dim), np.float32)
+
+        def take(i: int) -> dict[str, np.ndarray]:
+            k = int(length[i])
+            ep = {key: arr[i, :k].copy() for key, arr in buf.items()}
+            ep["timeouts"] = np.zeros(k, bool)
+            ep["timeouts"][-1] = not ep["terminals"][-1]
+            return ep
+
+        finished = []
+        obs, _ = envs.reset(seed=seed + lo)
+        for step in range(steps):
+            if n == n_envs:
+                actions = policy(obs)
+            else:
+                full_obs[lo:hi] = obs
+                actions = policy(full_obs)[lo:hi]
+            next_obs, real_next, rewards, terminated, truncated = envs.step(actions)
+            done = terminated | truncated
+            buf["observations"][rows, length] = obs
+            buf["actions"][rows, length] = actions
+            buf["rewards"][rows, length] = rewards
+            buf["next_observations"][rows, length] = real_next
+            buf["terminals"][rows, length] = terminated
+            length += 1
             for i in np.flatnonzero(done):
-                real_next[i] = infos["final_obs"][i]
-        buf["observations"][rows, length] = obs
-        buf["actions"][rows, length] = actions
-        buf["rewards"][rows, length] = rewards
-        buf["next_observations"][rows, length] = real_next
-        buf["terminals"][rows, length] = terminated
-        length += 1
-        for i in np.flatnonzero(done):
-            ep = take(int(i), truncated_at_end=True)
-            finished.append(ep)
-            returns.append(float(ep["rewards"].sum(dtype=np.float64)))
-            lengths.append(len(ep["rewards"]))
-            n_finished += len(ep["rewards"])
-            length[i] = 0
-        obs = next_obs
-        bar.update(n_envs)
-    bar.close()
-    cut = [take(i, truncated_at_end=True) for i in range(n_envs) if length[i] > 0]
-    episodes = finished + cut
+                finished.append((step, lo + int(i), take(int(i))))
+                length[i] = 0
+            obs = next_obs
+            on_step(n)
+        running = [(lo + i, take(i)) for i in range(n) if length[i] > 0]
+    finally:
+        envs.close()
+    share: dict[str, Any] = {"finished": finished, "running": running}
+    if isinstance(policy, BatchedActor):
+        # As numpy: a torch tensor crossing a process queue is shared by file descriptor,
+        # which dies with the worker.
+        share["generator_state"] = policy.generator.get_state().numpy().copy()
+    return share
+
+
+def _assemble(shares: list[dict[str, Any]], n_transitions: int) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """One dataset from the workers' episodes, in the order one process would have stored them."""
+    finished = sorted((item for s in shares for item in s["finished"]), key=lambda item: item[:2])
+    running = sorted((item for s in shares for item in s["running"]), key=lambda item: item[0])
+    episodes = [ep for *_, ep in finished] + [ep for _, ep in running]
     arrays = {key: np.concatenate([ep[key] for ep in episodes]) for key in episodes[0]}
     arrays = {key: arr[:n_transitions] for key, arr in arrays.items()}
     # The budget cut lands inside an episode: its last kept transition ends it as a timeout.
     if not arrays["terminals"][-1]:
         arrays["timeouts"][-1] = True
+    returns = [float(ep["rewards"].sum(dtype=np.float64)) for *_, ep in finished]
+    lengths = [len(ep["rewards"]) for *_, ep in finished]
     # Statistics only over finished episodes that the cut left whole.
     whole = np.cumsum(np.asarray(lengths, np.int64)) <= n_transitions
     stats = {
         "returns": np.asarray(returns)[whole],
         "lengths": np.asarray(lengths)[whole],
         "n_cut_episodes": len(episode_bounds(arrays["terminals"], arrays["timeouts"])) - int(whole.sum()),
-        "wall_s": time.perf_counter() - started,
     }
     return arrays, stats
+
+
+def _worker_main(policy, env_id, lo, hi, n_envs, steps, seed, counter, results) -> None:
+    torch.set_num_threads(1)
+    try:
+
+        def on_step(n: int) -> None:
+            with counter.get_lock():
+                counter.value += n
+
+        results.put((lo, "ok", _run_envs(policy, env_id, lo, hi, n_envs, steps, seed, on_step)))
+    except BaseException:  # report any failure to the parent instead of dying silently
+        import traceback
+
+        results.put((lo, "error", traceback.format_exc()))
+
+
+def _run_in_workers(policy, env_id, n_envs, steps, seed, workers, bar) -> list[dict[str, Any]]:
+    import multiprocessing as mp
+    import queue
+
+    # fork: no re-import of the caller's script (works without a __main__ guard); spawn elsewhere.
+    ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+    bounds = np.linspace(0, n_envs, workers + 1).round().astype(int)
+    counter = ctx.Value("q", 0)
+    results = ctx.Queue()
+    procs = [
+        ctx.Process(
+            target=_worker_main,
+            args=(policy, env_id, int(lo), int(hi), n_envs, steps, seed, counter, results),
+            daemon=True,
+        )
+        for lo, hi in zip(bounds[:-1], bounds[1:])
+    ]
+    for p in procs:
+        p.start()
+    shares: dict[int, Any] = {}
+    try:
+        while len(shares) < len(procs):
+            try:
+                lo, status, payload = results.get(timeout=0.25)
+            except queue.Empty:
+                dead = [p for p in procs if p.exitcode not in (None, 0)]
+                if dead and results.empty():
+                    raise RuntimeError(
+                        f"a collection worker for {env_id} died (exit code {dead[0].exitcode}); "
+                        "rerun, or pass workers=1 to collect in one process"
+                    ) from None
+            else:
+                if status == "error":
+                    raise RuntimeError(f"a collection worker for {env_id} failed:\n{payload}")
+                shares[lo] = payload
+            bar.update(counter.value - bar.n)
+    finally:
+        for p in procs:
+            if p.is_alive() and len(shares) < len(procs):
+                p.terminate()
+            p.join()
+    return [shares[lo] for lo in sorted(shares)]
 
 
 def _return_metadata(task: str, arrays: dict[str, np.ndarray], stats: dict[str, Any]) -> dict[str, Any]:
@@ -242,11 +384,14 @@ def collect_source(
     n_envs: int = DEFAULT_SOURCE_ENVS,
     policy_dir: str | None = None,
     progress: bool = True,
+    workers: int | None = None,
 ) -> Dataset:
     """Source data: the robot's medium policy, stochastic actions, in ``{robot}-source``.
 
-    ``robot`` may also be a task id of that robot. Returns an unsaved :class:`Dataset`
-    (kind ``source``) whose metadata records the policy's identity and sha256 and the settings.
+    ``robot`` may also be a task id of that robot. ``workers``: processes stepping the envs
+    (default :func:`default_workers`); the data do not depend on it. Returns an unsaved
+    :class:`Dataset` (kind ``source``) whose metadata records the policy's identity and sha256
+    and the settings.
     """
     from odrl_envs.datasets.behaviour import load_behaviour_policy
 
@@ -255,13 +400,17 @@ def collect_source(
     policy_dir = _resolve_policy_dir(robot, policy_dir)
     model, info = load_behaviour_policy(robot, policy_dir=policy_dir)
     actor = BatchedActor(model, deterministic=False, seed=seed)
-    arrays, stats = rollout(actor, task, n_transitions, n_envs=n_envs, seed=seed, progress=progress, desc=f"source {robot}")
+    workers = default_workers(n_transitions, n_envs) if workers is None else workers
+    arrays, stats = rollout(
+        actor, task, n_transitions, n_envs=n_envs, seed=seed, progress=progress, desc=f"source {robot}", workers=workers
+    )
     meta = {
         "task": task,
         "kind": "source",
         **_policy_identity(info, policy_dir),
         "seed": int(seed),
         "n_envs": int(n_envs),
+        "workers": int(workers),
         "actions_sampled": "stochastic (squashed Gaussian)",
         "quality": _quality(info),
         "collect_wall_s": stats["wall_s"],
@@ -323,12 +472,14 @@ def collect_target(
     n_envs: int | None = None,
     policy_dir: str | None = None,
     progress: bool = True,
+    workers: int | None = None,
 ) -> Dataset:
     """Target data: the robot's medium policy, fine-tuned in the target world for
     ``finetune_steps`` steps (``0``: as it is), rolled out with stochastic actions there.
 
     ``n_envs`` defaults to one env per 1,000 transitions (at most 8), so a 5,000-transition set
-    holds whole episodes as ODRL's does. Returns an unsaved :class:`Dataset` (kind ``target``).
+    holds whole episodes as ODRL's does. ``workers`` as in :func:`collect_source`.
+    Returns an unsaved :class:`Dataset` (kind ``target``).
     """
     from odrl_envs.datasets.behaviour import load_behaviour_policy
     from odrl_envs.tasks import resolve_task_id
@@ -348,7 +499,10 @@ def collect_target(
     finetune(model, task, finetune_steps, seed=seed, progress=progress)
     finetune_s = time.perf_counter() - started
     actor = BatchedActor(model, deterministic=False, seed=seed)
-    arrays, stats = rollout(actor, task, n_transitions, n_envs=n_envs, seed=seed, progress=progress, desc=f"target {task}")
+    workers = default_workers(n_transitions, n_envs) if workers is None else workers
+    arrays, stats = rollout(
+        actor, task, n_transitions, n_envs=n_envs, seed=seed, progress=progress, desc=f"target {task}", workers=workers
+    )
     returns_meta = _return_metadata(task, arrays, stats)
     meta = {
         "task": task,
@@ -356,6 +510,7 @@ def collect_target(
         **_policy_identity(info, policy_dir),
         "seed": int(seed),
         "n_envs": int(n_envs),
+        "workers": int(workers),
         "actions_sampled": "stochastic (squashed Gaussian)",
         "finetune_steps": int(finetune_steps),
         "finetune_warmup": int(DEFAULT_FINETUNE_WARMUP if finetune_steps > 0 else 0),
