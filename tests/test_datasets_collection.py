@@ -120,12 +120,34 @@ def test_worker_processes_collect_exactly_what_one_process_does():
     assert np.array_equal(many_actor.generator.get_state().numpy(), one_actor.generator.get_state().numpy())
 
 
+def test_worker_processes_pass_a_plain_row_wise_policy_what_one_process_passes():
+    # A policy with its own numpy RNG and float64 arithmetic: each worker calls it on the full
+    # batch, in the observations' own dtype, so its draws and rounding match one process.
+    def make_policy():
+        rng = np.random.default_rng(0)
+        return lambda obs: np.clip(0.5 * rng.normal(size=(len(obs), 3)) + np.sin(obs[:, :3] * 1e6), -1, 1)
+
+    one, _ = rollout(make_policy(), "Hopper-source", 1_001, n_envs=5, seed=1, progress=False, workers=1)
+    many, _ = rollout(make_policy(), "Hopper-source", 1_001, n_envs=5, seed=1, progress=False, workers=2)
+    assert one["terminals"].sum() >= 5
+    for key in one:
+        np.testing.assert_array_equal(many[key], one[key])
+
+
 def test_a_failing_worker_is_reported_with_its_error():
     def broken_policy(obs):
         raise ValueError("policy exploded")
 
     with pytest.raises(RuntimeError, match="collection worker for Hopper-source failed(.|\n)*policy exploded"):
         rollout(broken_policy, "Hopper-source", 100, n_envs=2, progress=False, workers=2)
+
+
+def test_a_worker_that_dies_without_sending_is_reported():
+    def dying_policy(obs):  # runs in the worker process: it exits without a result or a traceback
+        os._exit(3)
+
+    with pytest.raises(RuntimeError, match="died before sending its data \\(exit code 3\\)"):
+        rollout(dying_policy, "Hopper-source", 100, n_envs=2, progress=False, workers=2)
 
 
 def test_default_workers_use_one_process_for_small_collections():

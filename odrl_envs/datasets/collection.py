@@ -138,7 +138,8 @@ def rollout(
     torch.set_num_threads(1)
     try:
         if workers == 1:
-            share = _run_envs(policy, env_id, 0, n_envs, n_envs, steps, seed, bar.update)
+            share = _run_envs(policy, env_id, 0, n_envs, n_envs, steps, seed,
+                              lambda n: bar.update(min(n, n_transitions - bar.n)))
             shares = [share]
         else:
             shares = _run_in_workers(policy, env_id, n_envs, steps, seed, workers, bar)
@@ -205,7 +206,6 @@ def _run_envs(policy, env_id, lo, hi, n_envs, steps, seed, on_step) -> dict[str,
         }
         length = np.zeros(n, np.int64)
         rows = np.arange(n)
-        full_obs = np.zeros((n_envs, obs_dim), np.float32)
 
         def take(i: int) -> dict[str, np.ndarray]:
             k = int(length[i])
@@ -216,6 +216,7 @@ def _run_envs(policy, env_id, lo, hi, n_envs, steps, seed, on_step) -> dict[str,
 
         finished = []
         obs, _ = envs.reset(seed=seed + lo)
+        full_obs = np.zeros((n_envs, obs_dim), obs.dtype)  # the policy sees what one process would pass
         for step in range(steps):
             if n == n_envs:
                 actions = policy(obs)
@@ -268,62 +269,74 @@ def _assemble(shares: list[dict[str, Any]], n_transitions: int) -> tuple[dict[st
     return arrays, stats
 
 
-def _worker_main(policy, env_id, lo, hi, n_envs, steps, seed, counter, results) -> None:
+def _worker_main(policy, env_id, lo, hi, n_envs, steps, seed, progress, conn, other_conns) -> None:
+    # Hold no other worker's pipe: a worker that dies mid-send must leave its pipe with no writer,
+    # so the parent's receive ends in EOFError instead of waiting forever.
+    for other in other_conns:
+        other.close()
     torch.set_num_threads(1)
     try:
 
         def on_step(n: int) -> None:
-            with counter.get_lock():
-                counter.value += n
+            progress.value += n  # this worker's own counter: no lock a killed worker could hold
 
-        results.put((lo, "ok", _run_envs(policy, env_id, lo, hi, n_envs, steps, seed, on_step)))
+        result = ("ok", _run_envs(policy, env_id, lo, hi, n_envs, steps, seed, on_step))
     except BaseException:  # report any failure to the parent instead of dying silently
         import traceback
 
-        results.put((lo, "error", traceback.format_exc()))
+        result = ("error", traceback.format_exc())
+    conn.send(result)
+    conn.close()
 
 
 def _run_in_workers(policy, env_id, n_envs, steps, seed, workers, bar) -> list[dict[str, Any]]:
     import multiprocessing as mp
-    import queue
+    from multiprocessing.connection import wait
 
     # fork: no re-import of the caller's script (works without a __main__ guard); spawn elsewhere.
     ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
-    bounds = np.linspace(0, n_envs, workers + 1).round().astype(int)
-    counter = ctx.Value("q", 0)
-    results = ctx.Queue()
-    procs = [
-        ctx.Process(
+    edges = np.linspace(0, n_envs, workers + 1).round().astype(int)
+    bounds = [(int(edges[k]), int(edges[k + 1])) for k in range(workers)]
+    pipes = [ctx.Pipe(duplex=False) for _ in bounds]  # (receive end, send end) per worker
+    progress = [ctx.RawValue("q", 0) for _ in bounds]
+    procs = []
+    for k, (lo, hi) in enumerate(bounds):
+        others = [send for j, (_, send) in enumerate(pipes) if j != k]
+        procs.append(ctx.Process(
             target=_worker_main,
-            args=(policy, env_id, int(lo), int(hi), n_envs, steps, seed, counter, results),
+            args=(policy, env_id, lo, hi, n_envs, steps, seed, progress[k], pipes[k][1], others),
             daemon=True,
-        )
-        for lo, hi in zip(bounds[:-1], bounds[1:])
-    ]
-    for p in procs:
-        p.start()
+        ))
     shares: dict[int, Any] = {}
     try:
-        while len(shares) < len(procs):
-            try:
-                lo, status, payload = results.get(timeout=0.25)
-            except queue.Empty:
-                dead = [p for p in procs if p.exitcode not in (None, 0)]
-                if dead and results.empty():
+        for p in procs:
+            p.start()
+        for _, send in pipes:
+            send.close()  # the workers hold the only send ends now
+        pending = {pipes[k][0]: k for k in range(len(procs))}
+        while pending:
+            for conn in wait(list(pending), timeout=0.25):
+                k = pending.pop(conn)
+                try:
+                    status, payload = conn.recv()
+                except EOFError:
+                    procs[k].join(timeout=5)
                     raise RuntimeError(
-                        f"a collection worker for {env_id} died (exit code {dead[0].exitcode}); "
-                        "rerun, or pass workers=1 to collect in one process"
+                        f"a collection worker for {env_id} died before sending its data (exit code "
+                        f"{procs[k].exitcode}); rerun, or pass workers=1 to collect in one process"
                     ) from None
-            else:
                 if status == "error":
                     raise RuntimeError(f"a collection worker for {env_id} failed:\n{payload}")
-                shares[lo] = payload
-            bar.update(counter.value - bar.n)
+                shares[bounds[k][0]] = payload
+            bar.update(min(bar.total, sum(v.value for v in progress)) - bar.n)
     finally:
         for p in procs:
             if p.is_alive() and len(shares) < len(procs):
                 p.terminate()
-            p.join()
+            if p.pid is not None:
+                p.join()
+        for receive, _ in pipes:
+            receive.close()
     return [shares[lo] for lo in sorted(shares)]
 
 
@@ -400,7 +413,7 @@ def collect_source(
     policy_dir = _resolve_policy_dir(robot, policy_dir)
     model, info = load_behaviour_policy(robot, policy_dir=policy_dir)
     actor = BatchedActor(model, deterministic=False, seed=seed)
-    workers = default_workers(n_transitions, n_envs) if workers is None else workers
+    workers = min(n_envs, default_workers(n_transitions, n_envs) if workers is None else workers)
     arrays, stats = rollout(
         actor, task, n_transitions, n_envs=n_envs, seed=seed, progress=progress, desc=f"source {robot}", workers=workers
     )
@@ -499,7 +512,7 @@ def collect_target(
     finetune(model, task, finetune_steps, seed=seed, progress=progress)
     finetune_s = time.perf_counter() - started
     actor = BatchedActor(model, deterministic=False, seed=seed)
-    workers = default_workers(n_transitions, n_envs) if workers is None else workers
+    workers = min(n_envs, default_workers(n_transitions, n_envs) if workers is None else workers)
     arrays, stats = rollout(
         actor, task, n_transitions, n_envs=n_envs, seed=seed, progress=progress, desc=f"target {task}", workers=workers
     )
