@@ -25,21 +25,13 @@ import torch
 import odrl_envs  # noqa: F401  (registers the worlds)
 from cedge_agent import CEDGEPlanner
 from cedge_agent.config import GuidanceConfig
+from odrl_envs.evaluation import deterministic_returns
 from odrl_envs.scores import normalized_score
 
 
 def episode_score(planner: CEDGEPlanner, task: str, seed: int) -> float:
-    env = gymnasium.make(task)
-    obs, _ = env.reset(seed=seed)
     planner.set_seed(seed)
-    total, done = 0.0, False
-    while not done:
-        action, _ = planner.predict(obs, deterministic=True)
-        obs, reward, terminated, truncated, _ = env.step(action)
-        total += float(reward)
-        done = terminated or truncated
-    env.close()
-    return float(normalized_score(task, total))
+    return float(normalized_score(task, deterministic_returns(planner, task, episodes=1, seed=seed)[0]))
 
 
 def main() -> None:

@@ -164,8 +164,8 @@ class _EnvGroup:
     def __init__(self, env_id: str, n: int):
         self.envs = [gymnasium.make(env_id) for _ in range(n)]
 
-    def reset(self, seed: int) -> tuple[np.ndarray, None]:
-        return np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(self.envs)]), None
+    def reset(self, seed: int) -> np.ndarray:
+        return np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(self.envs)])
 
     def step(self, actions: np.ndarray):
         """Returns (next obs after any reset, the step's own next obs, rewards, terminated, truncated)."""
@@ -215,14 +215,11 @@ def _run_envs(policy, env_id, lo, hi, n_envs, steps, seed, on_step) -> dict[str,
             return ep
 
         finished = []
-        obs, _ = envs.reset(seed=seed + lo)
+        obs = envs.reset(seed=seed + lo)
         full_obs = np.zeros((n_envs, obs_dim), obs.dtype)  # the policy sees what one process would pass
         for step in range(steps):
-            if n == n_envs:
-                actions = policy(obs)
-            else:
-                full_obs[lo:hi] = obs
-                actions = policy(full_obs)[lo:hi]
+            full_obs[lo:hi] = obs
+            actions = policy(full_obs)[lo:hi]
             next_obs, real_next, rewards, terminated, truncated = envs.step(actions)
             done = terminated | truncated
             buf["observations"][rows, length] = obs
@@ -241,7 +238,7 @@ def _run_envs(policy, env_id, lo, hi, n_envs, steps, seed, on_step) -> dict[str,
         envs.close()
     share: dict[str, Any] = {"finished": finished, "running": running}
     if isinstance(policy, BatchedActor):
-        # As numpy: a torch tensor crossing a process queue is shared by file descriptor,
+        # As numpy: a torch tensor sent through a process pipe is shared by file descriptor,
         # which dies with the worker.
         share["generator_state"] = policy.generator.get_state().numpy().copy()
     return share
