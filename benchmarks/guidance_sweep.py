@@ -7,9 +7,13 @@ For each setting it draws --segments unconditioned segments (as CEDGE-Policy's g
 prints: the mean per-transition RMSE of s' against the true target simulator (raw units, lower is
 more target-like), the mean domain energy E1 at k = 0 (lower = classified more target-like), the
 mean predicted segment return J = -E2, and the mean |a| (saturated actions signal a runaway drift).
-The first row is the prior alone; the last is source data replayed in the target world when
---source is given. Settings: "TERMS@SCALE/CLIP", e.g. "all@1/1" (the default guidance),
-"domain@0.1/none".
+It also prints the dynamics error of the segments the synthetic-data filter keeps (lowest domain
+energy, then lowest return energy; --keep-domain / --keep-return). The last row is source data
+replayed in the target world when --source N is given (the target's dynamics gap).
+Settings: "TERMS@SCALE/CLIP[:KEY=VALUE,...]" with TERMS none/all/domain/return/policy, CLIP a number
+or none, and the keys form (score/mean/x0), norm (0/1: per-term gradient normalization), stop
+(unguided last steps), skip (unguided noisiest steps), temp (temperature); e.g. "all@1/1" (the
+paper's form), "all@0.1/0.05:form=x0,norm=1,stop=2".
 """
 
 from __future__ import annotations
@@ -25,23 +29,35 @@ from cedge_agent.config import GuidanceConfig
 from cedge_agent.diffusion import TrajectoryPrior
 from cedge_agent.energies import EnergySet
 from cedge_agent.sampler import GuidedSampler
-from cedge_agent.synthetic import dynamics_error, segments_to_transitions
+from cedge_agent.synthetic import dynamics_error, segments_to_transitions, two_stage_filter
 
-DEFAULT_SETTINGS = ["none@0/1", "all@1/1", "all@0.3/1", "all@0.1/1", "all@0.03/1", "all@0.1/0.1",
-                    "domain@1/1", "domain@0.1/1", "return@1/1", "policy@1/1"]
+DEFAULT_SETTINGS = ["none@0/1", "all@1/1", "all@0.1/1", "all@0.1/0.1",
+                    "all@0.3/1:form=mean", "all@0.1/0.05:form=x0,norm=1", "all@0.03/0.05:form=x0,norm=1",
+                    "domain@0.03/0.05:form=x0,norm=1", "all@0.03/0.05:form=x0,norm=1,stop=2,skip=5"]
+_KEYS = {"form": ("form", str), "norm": ("normalize_terms", lambda v: v in ("1", "true")),
+         "stop": ("stop_grad_steps", int), "skip": ("skip_noisiest", int), "temp": ("temperature", float)}
 
 
 def parse_setting(text: str, base: GuidanceConfig) -> GuidanceConfig:
-    """'TERMS@SCALE/CLIP' -> GuidanceConfig (TERMS: none/all/domain/return/policy; CLIP: a number or none)."""
+    """'TERMS@SCALE/CLIP[:KEY=VALUE,...]' -> GuidanceConfig (see the module docstring)."""
     try:
-        terms, rest = text.split("@")
+        head, _, extra = text.partition(":")
+        terms, rest = head.split("@")
         scale, clip = rest.split("/")
         ablation = GuidanceConfig.ablation(terms)
+        fields = {}
+        for item in filter(None, extra.split(",")):
+            key, value = item.split("=")
+            if key not in _KEYS:
+                raise ValueError(f"unknown key {key!r}; keys: {', '.join(_KEYS)}")
+            name, parse = _KEYS[key]
+            fields[name] = parse(value)
         return dataclasses.replace(base, use_domain=ablation.use_domain, use_return=ablation.use_return,
                                    use_policy=ablation.use_policy, guidance_scale=float(scale),
-                                   guidance_clip=None if clip == "none" else float(clip))
+                                   guidance_clip=None if clip == "none" else float(clip), **fields)
     except ValueError as exc:
-        raise SystemExit(f"setting {text!r}: expected TERMS@SCALE/CLIP such as all@0.1/1 ({exc})") from exc
+        raise SystemExit(f"setting {text!r}: expected TERMS@SCALE/CLIP[:KEY=VALUE,...] such as "
+                         f"all@0.1/0.05:form=x0,norm=1 ({exc})") from exc
 
 
 def main() -> None:
@@ -56,16 +72,23 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--policy-state-grad", action="store_true",
                     help="let the policy energy's gradient move the states too (GuidanceConfig.policy_state_grad)")
+    ap.add_argument("--temperature", type=float, default=GuidanceConfig().temperature,
+                    help="reverse-sampling temperature of every setting without its own temp=")
+    ap.add_argument("--keep-domain", type=float, default=0.1)
+    ap.add_argument("--keep-return", type=float, default=0.5)
+    ap.add_argument("--source", type=int, default=0, metavar="N",
+                    help="also score N transitions of the task's source data replayed in the target world")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
 
     prior = TrajectoryPrior.load(args.prior)
     energies = EnergySet.load(args.energies, prior)
     norm, od = prior.normalizer, prior.obs_dim
-    base = GuidanceConfig(dtype=args.dtype, policy_state_grad=args.policy_state_grad)
+    base = GuidanceConfig(dtype=args.dtype, policy_state_grad=args.policy_state_grad, temperature=args.temperature)
     print(f"task={args.task} prior H={prior.horizon} segments={args.segments} dtype={args.dtype} "
-          f"policy_state_grad={args.policy_state_grad}")
-    print(f"{'setting':16s} {'dyn_rmse':>9s} {'E1_domain':>10s} {'J_return':>9s} {'mean|a|':>8s} {'seconds':>8s}")
+          f"temperature={args.temperature} policy_state_grad={args.policy_state_grad}")
+    print(f"{'setting':44s} {'dyn_rmse':>9s} {'filtered':>9s} {'E1_domain':>10s} {'J_return':>9s} {'mean|a|':>8s} "
+          f"{'seconds':>8s}")
     for text in args.settings:
         g = parse_setting(text, base)
         sampler = GuidedSampler.from_models(prior, energies, g)
@@ -76,8 +99,17 @@ def main() -> None:
         obs = norm.unnormalize(x[..., :od]).numpy()
         act = x[..., od:].clamp(-1, 1).numpy()
         err = dynamics_error(args.task, segments_to_transitions(obs, act), seed=args.seed)
-        print(f"{text:16s} {err['mean_rmse']:9.3f} {e['domain'].mean().item():10.3f} "
+        kept = two_stage_filter(e["domain"].numpy(), e["return"].numpy(), args.keep_domain, args.keep_return)
+        err_f = dynamics_error(args.task, segments_to_transitions(obs[kept], act[kept]), seed=args.seed)
+        print(f"{text:44s} {err['mean_rmse']:9.3f} {err_f['mean_rmse']:9.3f} {e['domain'].mean().item():10.3f} "
               f"{-e['return'].mean().item():9.3f} {np.abs(act).mean():8.3f} {dt:8.1f}", flush=True)
+    if args.source:
+        from odrl_envs import datasets
+
+        src = datasets.load(args.task, kind="source", n_transitions=args.source)
+        err = dynamics_error(args.task, {k: np.asarray(src[k]) for k in ("observations", "actions", "next_observations")},
+                             seed=args.seed)
+        print(f"{'source data replayed in the target':44s} {err['mean_rmse']:9.3f}")
 
 
 if __name__ == "__main__":

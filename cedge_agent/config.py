@@ -54,6 +54,17 @@ class PriorConfig:
     grad_clip: float | None = None
     log_every: int = 100
     ckpt_every: int = 5_000
+    # Training recipe. Defaults reproduce the plain recipe (fp32, cosine from the first step, every
+    # entry weighted alike); the cpu preset uses large bfloat16 batches, warm-up and Diffuser's
+    # first-action weight, which decide whether a prior trained for minutes can plan.
+    dtype: Literal["float32", "bfloat16"] = "float32"  # autocast dtype of the training step (weights stay fp32)
+    warmup_steps: int = 0  # linear warm-up of the learning rate, then cosine decay
+    lr_final_ratio: float = 0.0  # the cosine decays to lr * lr_final_ratio
+    action_weight: float = 1.0  # loss weight of a_0, the action a planner executes (Diffuser: 10)
+    # Every N steps (0: never), the EMA prior's physical error: segments sampled from fixed first
+    # states of the data, replayed through the true SOURCE simulator (see prior_model_error).
+    model_error_every: int = 0
+    model_error_states: int = 256
 
     def channels(self) -> tuple[int, ...]:
         """Compounded channel widths, e.g. (32, 128, 256)."""
@@ -96,10 +107,22 @@ class EnergyConfig:
 class GuidanceConfig:
     """Energy-guided reverse diffusion (Algorithm 3) and the planner around it.
 
-    E = l1 E1 + l2 E2 + l3 E3; h = -grad E; s~ = s + rho_k h with
-    rho_k = guidance_scale, then the guidance drift is clipped per sample so that
-    ||rho_k h|| <= guidance_clip * ||s|| (the prior's score norm at that step); ``None`` disables the
-    clip. The relative clip keeps a badly scaled energy from overpowering the prior at any noise level.
+    E = l1 E1 + l2 E2 + l3 E3 and h = -grad E. Where the guidance acts is ``form``:
+
+    - ``"score"`` (the paper's Algorithm 3): h is taken at the noisy sample (x_k, k) and added to
+      the prior's score, s~ = s + rho h, the drift clipped per sample to
+      ||rho h|| <= guidance_clip * ||s||; x_{k-1} = (x_k + beta_k s~) / sqrt(alpha_k) + noise. The
+      update multiplies the drift by beta_k / sqrt(alpha_k) (31.6 at k = T).
+    - ``"mean"`` (classifier guidance, as Diffuser): h at (x_k, k) moves the posterior mean by
+      rho sigma_k^2 h, the displacement's per-entry RMS clipped to guidance_clip * sigma_k.
+    - ``"x0"``: h is taken at the denoiser's clean estimate x0_hat (level 0, where the energies
+      were trained) and moves it, x0~ = x0_hat + rho h, per-entry RMS clipped to guidance_clip
+      (normalized units); the posterior mean is computed from x0~.
+
+    ``normalize_terms`` scales each term's gradient to unit per-entry RMS per sample before the
+    weights l_i, so rho is a displacement size, not an energy-unit product. No guidance is applied
+    at the ``skip_noisiest`` noisiest steps nor at the last ``stop_grad_steps`` steps
+    (Diffuser's t_stopgrad).
     """
 
     use_domain: bool = True
@@ -108,9 +131,15 @@ class GuidanceConfig:
     lambda_domain: float = 1.0  # l1 in {0.1, 0.5, 1.0, 2.0}
     lambda_return: float = 1.0  # l2 in {0.1, 0.5, 1.0, 2.0}
     lambda_policy: float = 0.1  # l3
-    guidance_scale: float = 1.0  # rho_k, constant over k
+    guidance_scale: float = 1.0  # rho_k, constant over the guided steps
     guidance_clip: float | None = 1.0
-    temperature: float = 0.5  # scales the initial noise tau_T only
+    form: Literal["score", "mean", "x0"] = "score"
+    normalize_terms: bool = False
+    stop_grad_steps: int = 0  # no guidance at k <= stop_grad_steps
+    skip_noisiest: int = 0  # no guidance at k > T - skip_noisiest
+    # The reverse-sampling temperature: scales the initial noise tau_T and the noise of every
+    # reverse step (1 = the prior's own distribution; lower = more typical samples).
+    temperature: float = 0.5
     # E3's gradient reaches the actions only (False) or also the states (True). Measured on
     # HalfCheetah-gravity-0.5 (benchmarks/guidance_sweep.py): through the states it drags them to
     # where the behaviour policy is most peaked, off the data manifold (target-dynamics RMSE of
@@ -179,6 +208,24 @@ def prior_config_from_dict(d: dict[str, Any]) -> PriorConfig:
     return PriorConfig(**d)
 
 
+# Diffuser's value guidance for locomotion (its config/locomotion.py): scale 0.1 and no gradient at
+# the last 2 steps, HalfCheetah 0.001 and 4; the gradient scaled by the posterior variance.
+DIFFUSER_VALUE_GUIDANCE: dict[str, tuple[float, int]] = {"HalfCheetah": (0.001, 4)}
+DIFFUSER_VALUE_GUIDANCE_DEFAULT = (0.1, 2)
+
+
+def diffuser_guidance(robot: str, base: GuidanceConfig) -> GuidanceConfig:
+    """The Diffuser baseline's sampling: guided by the return-to-go value alone (E2 of an energy set
+    with ``return_target="rtg"``) in Diffuser's form and strengths, ranked by it, temperature 1.
+    Diffuser takes two gradient steps per denoising step; here one, as for every other method."""
+    scale, stop = DIFFUSER_VALUE_GUIDANCE.get(robot, DIFFUSER_VALUE_GUIDANCE_DEFAULT)
+    return dataclasses.replace(
+        base, use_domain=False, use_return=True, use_policy=False, lambda_return=1.0, form="mean",
+        guidance_scale=scale, guidance_clip=None, normalize_terms=False, stop_grad_steps=stop, skip_noisiest=0,
+        temperature=1.0,
+    )
+
+
 def robot_of(task: str) -> str:
     """'HalfCheetah-gravity-0.5' -> 'HalfCheetah'."""
     robot = task.split("-")[0]
@@ -204,8 +251,19 @@ def make_config(preset: str = "paper", robot: str = "HalfCheetah", seed: int = 0
     if preset == "cpu":
         # Measured on the loaded 2-core box with torch.set_num_threads(1): 0.105 s per prior step and
         # 0.059 s per energy step (HalfCheetah, batch 64): 8k + 6k steps ~ 20 min in total.
-        prior = dataclasses.replace(prior, steps=8_000, ema_decay=0.999, log_every=50, ckpt_every=1_000)
-        energy = dataclasses.replace(energy, steps=6_000, lr=1e-3, log_every=50, ckpt_every=1_000)
+        # Large bfloat16 batches (AMX), warm-up + cosine, Diffuser's first-action weight: the number of
+        # segments seen decides whether a short-trained prior models the physics and can plan.
+        # H = 4: 5,000 x 1,024 = 5.1M segments (10x the plain recipe's 8,000 x 64). H = 32 costs ~8x
+        # more per segment: 5,000 x 256 = 1.3M segments fit its 30-minute budget.
+        big = horizon <= 8
+        prior = dataclasses.replace(
+            prior, steps=5_000, batch_size=1_024 if big else 256, lr=1e-3 if big else 5e-4, warmup_steps=250,
+            lr_final_ratio=0.05, ema_decay=0.998, action_weight=10.0, dtype="bfloat16", log_every=50,
+            ckpt_every=500, model_error_every=500,
+        )
+        # return-to-go target, as Diffuser's value: a 4-step segment return is nearly fixed by the
+        # first state, so ranking candidates of one state by it does nothing
+        energy = dataclasses.replace(energy, steps=6_000, lr=1e-3, log_every=50, ckpt_every=1_000, return_target="rtg")
         # Half-width return network (16/64/128 for H=4). Measured on the loaded 2-core box, 1 thread:
         # its gradient at 640 samples drops 70 -> 32 ms (fp32), 49 -> 32 ms (bf16); it ranks the 64
         # candidates and guides, the prior (full width) still generates. The paper preset keeps 32.

@@ -166,7 +166,11 @@ class TrajectoryPrior(nn.Module):
 
 def prior_loss(prior: TrajectoryPrior, x0: torch.Tensor, generator: torch.Generator | None = None,
                uncond_prob: float | None = None) -> torch.Tensor:
-    """||D(tau_k, k) - tau_0||^2 over the entries that are not inpainted; x0 (B, H, C) normalized."""
+    """Weighted ||D(tau_k, k) - tau_0||^2 over the entries that are not inpainted; x0 (B, H, C) normalized.
+
+    Each entry weighs 1 except the first action, which weighs ``config.action_weight``; the loss is
+    divided by the total weight, so with weight 1 it is the plain mean squared error.
+    """
     b = x0.shape[0]
     sched = _schedule_cache(prior)
     p = prior.config.uncond_prob if uncond_prob is None else uncond_prob
@@ -175,9 +179,25 @@ def prior_loss(prior: TrajectoryPrior, x0: torch.Tensor, generator: torch.Genera
     cond = torch.rand(b, generator=generator, device=x0.device) >= p
     known, ch = first_state_mask(b, prior.horizon, prior.obs_dim, prior.transition_dim, cond, x0.device)
     xk = torch.where(known, x0, sched.q_sample(x0, k, noise))
-    pred = prior.denoise(xk, k.float(), ch)
-    free = (~known).float()
-    return ((pred - x0).pow(2) * free).sum() / free.sum()
+    pred = prior.denoise(xk, k.float(), ch).float()
+    weight = (~known).float()
+    if prior.config.action_weight != 1.0:
+        weight = weight * _entry_weights(prior, x0.device)
+    return ((pred - x0).pow(2) * weight).sum() / weight.sum()
+
+
+def _entry_weights(prior: TrajectoryPrior, device: torch.device) -> torch.Tensor:
+    w = torch.ones(1, prior.horizon, prior.transition_dim, device=device)
+    w[0, 0, prior.obs_dim :] = prior.config.action_weight
+    return w
+
+
+def lr_factor(step: int, total: int, warmup: int, final_ratio: float) -> float:
+    """Learning-rate multiplier: linear warm-up over ``warmup`` steps, then cosine to ``final_ratio``."""
+    if warmup > 0 and step < warmup:
+        return (step + 1) / warmup
+    t = (step - warmup) / max(total - warmup, 1)
+    return final_ratio + (1 - final_ratio) * 0.5 * (1 + math.cos(math.pi * min(t, 1.0)))
 
 
 def _schedule_cache(prior: TrajectoryPrior) -> CosineSchedule:
@@ -210,7 +230,8 @@ def train_prior(
 
     ``source``: a D4RL-layout dict (the normalizer is fitted on it) or a SegmentDataset of horizon
     ``config.prior.horizon``. ``steps`` overrides ``config.prior.steps`` (the step budget).
-    Writes ``run_dir/prior_train.csv`` (step, loss, lr), a resumable weights-only checkpoint
+    Writes ``run_dir/prior_train.csv`` (step, loss, lr, and every ``model_error_every`` steps the EMA
+    prior's model_error and a0_error_k1 of :mod:`cedge_agent.prior_quality`), a resumable weights-only checkpoint
     ``run_dir/prior_ckpt.pt`` every ``ckpt_every`` steps, and ``run_dir/config.json``.
     With ``resume`` an existing checkpoint for the same config and data continues where it stopped.
     """
@@ -230,7 +251,8 @@ def train_prior(
     prior = TrajectoryPrior(pc, source.obs_dim, source.act_dim, source.normalizer, source.content_hash).to(device)
     ema = copy.deepcopy(prior).eval()
     opt = torch.optim.AdamW(prior.parameters(), lr=pc.lr, weight_decay=pc.weight_decay, betas=pc.betas)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(total, 1))
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda n: lr_factor(n, total, pc.warmup_steps, pc.lr_final_ratio))
     gen = torch.Generator(device=device)
     gen.manual_seed(config.seed)
     ckpt_path = os.path.join(run_dir, "prior_ckpt.pt")
@@ -247,13 +269,21 @@ def train_prior(
         sched.load_state_dict(st["sched"])
         gen.set_state(st["gen"].cpu())
         start = int(st["step"])
-    log = CsvLog(os.path.join(run_dir, "prior_train.csv"), ["step", "loss", "lr"], resume_step=start)
+    log = CsvLog(os.path.join(run_dir, "prior_train.csv"), ["step", "loss", "lr", "model_error", "a0_error_k1"],
+                 resume_step=start)
+    probe = None
+    if pc.model_error_every > 0:
+        from cedge_agent.prior_quality import PriorProbe, source_task
+
+        probe = PriorProbe.from_dataset(source, source_task(config.robot), pc.model_error_states, config.seed)
     prior.train()
     bar = tqdm(range(start, total), initial=start, total=total, desc="prior", disable=not progress)
     run_loss, n_loss = torch.zeros((), device=device), 0
+    autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=pc.dtype == "bfloat16")
     for step in bar:
         x0, _, _ = source.sample_segments(pc.batch_size, gen)
-        loss = prior_loss(prior, x0, gen)
+        with autocast:
+            loss = prior_loss(prior, x0, gen)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         if pc.grad_clip:
@@ -264,10 +294,17 @@ def train_prior(
         run_loss += loss.detach()
         n_loss += 1
         done = step + 1
-        if done % pc.log_every == 0 or done == total:
+        measure = probe is not None and (done % pc.model_error_every == 0 or done == total)
+        if done % pc.log_every == 0 or done == total or measure:
             val = float(run_loss) / n_loss  # host sync only at logging time
-            log.write(step=done, loss=f"{val:.6f}", lr=f"{sched.get_last_lr()[0]:.3e}")
-            bar.set_postfix(loss=f"{val:.4f}")
+            if not math.isfinite(val):  # stop before a NaN prior reaches a checkpoint or the shared cache
+                raise FloatingPointError(f"prior training: loss is {val} by step {done}; lower cedge.prior.lr "
+                                         f"(now {pc.lr:g}) or train in cedge.prior.dtype=float32")
+            quality = {}
+            if measure:
+                quality = {"model_error": f"{probe.model_error(ema):.5f}", "a0_error_k1": f"{probe.a0_error_k1(ema):.5f}"}
+            log.write(step=done, loss=f"{val:.6f}", lr=f"{sched.get_last_lr()[0]:.3e}", **quality)
+            bar.set_postfix(loss=f"{val:.4f}", **quality)
             run_loss.zero_()
             n_loss = 0
         if done % pc.ckpt_every == 0 or done == total:

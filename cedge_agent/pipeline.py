@@ -4,7 +4,7 @@ Methods and the stages they run, in order:
 
     cedge-planner  data, prior (source), energies, planner, evaluate
     cedge-policy   data, prior (source), energies, reward, synthetic, iql, evaluate
-    diffuser       data, prior (source + target), energies, planner (no guidance), evaluate
+    diffuser       data, prior (source + target), energies, planner (return-to-go value guidance), evaluate
     iql            data, iql (on --data: source, target or source+target), evaluate
 
 The prior is the expensive part and depends only on the robot, its training data and its config,
@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from cedge_agent.config import CEDGEConfig, GuidanceConfig, make_config, prior_config_from_dict
+from cedge_agent.config import CEDGEConfig, GuidanceConfig, diffuser_guidance, make_config, prior_config_from_dict
 from cedge_agent.iql import IQLConfig
 from cedge_agent.rewards import RewardConfig
 from cedge_agent.runs import Run, sha256_json
@@ -246,10 +246,13 @@ class RunSpec:
 def resolve_config(spec: RunSpec, overrides: list[str] | None = None) -> PipelineConfig:
     """Preset, then the method's guidance choice, then the user's overrides."""
     config = preset_config(spec.preset, spec.task, spec.seed)
-    guidance_name = "none" if spec.method == "diffuser" else spec.guidance
     g = config.cedge.guidance
-    ablation = GuidanceConfig.ablation(guidance_name)
-    g = dataclasses.replace(g, use_domain=ablation.use_domain, use_return=ablation.use_return, use_policy=ablation.use_policy)
+    if spec.method == "diffuser":
+        g = diffuser_guidance(config.cedge.robot, g)
+    else:
+        ablation = GuidanceConfig.ablation(spec.guidance)
+        g = dataclasses.replace(g, use_domain=ablation.use_domain, use_return=ablation.use_return,
+                                use_policy=ablation.use_policy)
     config = dataclasses.replace(config, cedge=dataclasses.replace(config.cedge, guidance=g))
     return apply_overrides(config, overrides or [])
 

@@ -2,7 +2,7 @@
 
 For each observation, ``n_candidates`` segments are sampled from the current (inpainted) state,
 all environments and candidates in ONE batched sampler call; the candidate with the lowest return
-energy E2(tau_0, 0) is chosen (without energies: the first candidate, i.e. a plain prior sample),
+energy E2(tau_0, 0) is chosen (without energies: one candidate is drawn, a plain prior sample),
 and its first action, clipped to the action space, is executed.
 
 Randomness: the planner owns a torch.Generator seeded with ``seed``; the same seed and the same
@@ -89,7 +89,8 @@ class CEDGEPlanner:
     def plan(self, obs: torch.Tensor, generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Env-scale observations (B, obs_dim) -> (first actions (B, act_dim) clipped, best normalized
         segments (B, H, obs+act))."""
-        b, c = obs.shape[0], self.guidance.n_candidates
+        # without a return energy to rank by, one candidate is all the planner can use
+        b, c = obs.shape[0], self.guidance.n_candidates if self.energies is not None else 1
         first = self.prior.normalizer.normalize(obs.to(self.device, torch.float32)).repeat_interleave(c, dim=0)
         out = self.sampler.sample(first_obs=first, generator=generator or self.generator)
         traj = out.trajectories.view(b, c, self.prior.horizon, -1)

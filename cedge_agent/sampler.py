@@ -3,16 +3,17 @@
 On normalized trajectories x (N, H, obs+act), for k = T..1 (each index once):
     x0_hat = D(x_k, k)
     s      = -(x_k - sqrt(abar_k) x0_hat) / (1 - abar_k)                  (prior score)
-    h      = -grad_x E(x_k, k),  E = l1 E1 + l2 E2 + l3 E3 (enabled terms only)
-    g      = rho_k h, rho_k = guidance_scale, clipped per sample to ||g|| <= guidance_clip * ||s||
-    mu     = (x_k + beta_k (s + g)) / sqrt(alpha_k)
-    x_{k-1} = mu + sigma_k z (DDPM posterior std; z = 0 at k = 1)
-x_T = temperature * z. When ``first_obs`` is given, x[:, 0, :obs] is set to it before the first
-step and after every update (the known entries get no guidance and are excluded from the norms).
+    x_{k-1} = (x_k + beta_k s) / sqrt(alpha_k) + temperature * sigma_k z  (DDPM posterior; z = 0 at k = 1)
+with guidance h = -grad E, E = l1 E1 + l2 E2 + l3 E3 (enabled terms only), entering where
+``GuidanceConfig.form`` says: added to s (``score``, the paper's form), added to the posterior
+mean as rho sigma_k^2 h (``mean``, classifier guidance), or moving x0_hat by rho h with h taken at
+x0_hat (``x0``). x_T = temperature * z. When ``first_obs`` is given, x[:, 0, :obs] is set to it
+before the first step and after every update (the known entries get no guidance and are excluded
+from the norms).
 
 Everything that does not depend on x is prepared once in ``__init__`` (schedule scalars, level
-tensors) or once per call (masks); the loop does no host synchronisation, so it runs the same on
-CUDA. All tensors follow the device of the denoiser's parameters.
+tensors, which steps are guided) or once per call (masks); the loop does no host synchronisation,
+so it runs the same on CUDA. All tensors follow the device of the denoiser's parameters.
 """
 
 from __future__ import annotations
@@ -68,18 +69,31 @@ class GuidedSampler:
         self.steps = schedule.sampling_steps()
         if len(set(self.steps)) != len(self.steps):
             raise AssertionError("sampling schedule repeats a step index")
+        g = self.guidance
+        if g.form not in ("score", "mean", "x0"):
+            raise ValueError(f"guidance.form must be 'score', 'mean' or 'x0', got {g.form!r}")
+        if g.stop_grad_steps < 0 or g.skip_noisiest < 0:
+            raise ValueError(f"guidance.stop_grad_steps ({g.stop_grad_steps}) and skip_noisiest ({g.skip_noisiest}) "
+                             "must be >= 0")
+        if g.temperature < 0:
+            raise ValueError(f"guidance.temperature must be >= 0, got {g.temperature}")
+        T = schedule.n_timesteps
+        self.guided_steps = frozenset(k for k in self.steps
+                                      if self.active and g.stop_grad_steps < k <= T - g.skip_noisiest)
         # python scalars, computed once: no per-step tensor indexing or host synchronisation
-        sab = schedule.sqrt_abar.tolist()
-        ab = schedule.abar.tolist()
-        self._coef = {k: (sab[k], 1.0 - ab[k], schedule.betas.tolist()[k], schedule.sqrt_alphas.tolist()[k],
-                          schedule.posterior_std.tolist()[k]) for k in self.steps}
+        sab, ab = schedule.sqrt_abar.tolist(), schedule.abar.tolist()
+        betas, sqa, std = schedule.betas.tolist(), schedule.sqrt_alphas.tolist(), schedule.posterior_std.tolist()
+        var = schedule.posterior_var.tolist()
+        # classifier guidance's variance at k = 1 (where the posterior's is 0): k = 2's, as Diffuser clips it
+        var_g = {k: var[k] if k > 1 or T < 2 else var[2] for k in self.steps}
+        noise_std = {k: g.temperature * (std[k] if k > 1 else 0.0) for k in self.steps}
+        self._coef = {k: (sab[k], 1.0 - ab[k], betas[k], sqa[k], noise_std[k], var_g[k]) for k in self.steps}
         self._levels = {k: torch.full((1,), float(k), device=self.device) for k in [*self.steps, 0]}
         self._step_fn: Callable | None = None  # the compiled step; None: eager
         self.compile_failed = False  # set when torch.compile failed and sampling runs eager
-        if self.guidance.compile:
+        if g.compile:
             self._step_fn = torch.compile(self._step, dynamic=False)
-            self._coef_t = {k: torch.tensor(c[:4] + (c[4] if k > 1 else 0.0,), device=self.device)
-                            for k, c in self._coef.items()}
+            self._coef_t = {k: torch.tensor(c, device=self.device) for k, c in self._coef.items()}
 
     @classmethod
     def from_models(cls, prior: TrajectoryPrior, energies: "torch.nn.Module | None" = None,
@@ -107,33 +121,51 @@ class GuidedSampler:
             e = e + w * fn(x, level).float()
         return e
 
+    def _term_grads(self, x: torch.Tensor, level: torch.Tensor, functional: bool) -> torch.Tensor:
+        """-grad_x of the weighted energy, each term's gradient first scaled to unit per-entry RMS
+        per sample when ``normalize_terms`` (then only the weights l_i set the terms' balance)."""
+        terms = [(w, fn) for w, fn in self.active] if self.guidance.normalize_terms else [(1.0, self.total_energy)]
+        out = torch.zeros_like(x, dtype=torch.float32)
+        for w, fn in terms:
+            def energy_sum(xx: torch.Tensor, fn=fn) -> torch.Tensor:
+                with self._autocast():
+                    return fn(xx, level).float().sum()
+
+            if functional:  # torch.func.grad: w.r.t. x only, so compiled backward skips the weights
+                grad = torch.func.grad(energy_sum)(x).float()
+            else:
+                with torch.enable_grad():
+                    xg = x.detach().requires_grad_(True)
+                    (grad,) = torch.autograd.grad(energy_sum(xg), xg)
+                grad = grad.float()
+            if self.guidance.normalize_terms:
+                rms = grad.pow(2).mean(dim=(1, 2), keepdim=True).sqrt().clamp_min(1e-12)
+                grad = grad / rms
+            out = out - w * grad
+        return out
+
     def guidance_grad(self, x: torch.Tensor, level: torch.Tensor) -> torch.Tensor:
         """h = -grad_x E(x, level), (N, H, C) float32 (autograd; the compiled step uses torch.func)."""
-        with torch.enable_grad(), self._autocast():
-            xg = x.detach().requires_grad_(True)
-            (g,) = torch.autograd.grad(self.total_energy(xg, level).sum(), xg)
-        return -g.float()
-
-    def _guidance_grad_functional(self, x: torch.Tensor, level: torch.Tensor) -> torch.Tensor:
-        # torch.func.grad differentiates w.r.t. x only (weights stay constants), so the compiled
-        # backward computes no parameter gradients
-        def energy_sum(xx: torch.Tensor) -> torch.Tensor:
-            with self._autocast():
-                return self.total_energy(xx, level).sum()
-
-        return -torch.func.grad(energy_sum)(x).float()
+        return self._term_grads(x, level, functional=torch.compiler.is_compiling())
 
     def _step(self, x: torch.Tensor, level: torch.Tensor, known_ch: torch.Tensor, free: torch.Tensor,
-              coef: tuple, noise: torch.Tensor | None, first_obs: torch.Tensor | None) -> torch.Tensor:
-        """One reverse step k -> k-1 (coef = sqrt(abar), 1 - abar, beta, sqrt(alpha), sigma)."""
-        sab, one_m_ab, beta, sqrt_a, sigma = coef
+              coef: tuple, noise: torch.Tensor | None, first_obs: torch.Tensor | None,
+              guide: bool = False) -> torch.Tensor:
+        """One reverse step k -> k-1 (coef = sqrt(abar), 1 - abar, beta, sqrt(alpha), noise std,
+        guidance variance); ``guide``: whether this step is guided."""
+        sab, one_m_ab, beta, sqrt_a, noise_std, var_g = coef
         g = self.guidance
+        guide = guide and bool(self.active)
         with self._autocast():
             x0 = self.denoise(x, level, known_ch).float()
+        if guide and g.form == "mean":
+            h_mean = self.guidance_grad(x, level) * free
+        if guide and g.form == "x0":
+            d = g.guidance_scale * self.guidance_grad(x0, self._levels[0]) * free
+            x0 = x0 + _clip_rms(d, g.guidance_clip, free)
         score = (sab * x0 - x) / one_m_ab
-        if self.active:
-            grad = self._guidance_grad_functional(x, level) if torch.compiler.is_compiling() else self.guidance_grad(x, level)
-            gd = g.guidance_scale * grad * free
+        if guide and g.form == "score":
+            gd = g.guidance_scale * self.guidance_grad(x, level) * free
             if g.guidance_clip is not None:
                 s_norm = (score * free).flatten(1).norm(dim=1)
                 g_norm = gd.flatten(1).norm(dim=1)
@@ -141,8 +173,12 @@ class GuidedSampler:
                 gd = gd * factor[:, None, None]
             score = score + gd
         x = (x + beta * score) / sqrt_a
+        if guide and g.form == "mean":
+            d = g.guidance_scale * var_g * h_mean
+            clip = None if g.guidance_clip is None else g.guidance_clip * var_g ** 0.5
+            x = x + _clip_rms(d, clip, free)
         if noise is not None:
-            x = x + sigma * noise
+            x = x + noise_std * noise
         if first_obs is not None:
             x[:, 0, : self.obs_dim] = first_obs
         return x
@@ -169,8 +205,7 @@ class GuidedSampler:
 
     @torch.no_grad()
     def sample(self, n: int | None = None, first_obs: torch.Tensor | None = None,
-               generator: torch.Generator | None = None, return_energies: bool = False,
-               temperature: float | None = None) -> SampleOutput:
+               generator: torch.Generator | None = None, return_energies: bool = False) -> SampleOutput:
         """Draw N guided samples.
 
         Args:
@@ -178,7 +213,6 @@ class GuidedSampler:
             first_obs: None (unconditioned) or (N, obs_dim) NORMALIZED first states to inpaint.
             generator: torch.Generator on the sampler's device, for reproducibility.
             return_energies: also evaluate every available energy on the final samples (k = 0).
-            temperature: overrides guidance.temperature for the initial noise.
         Returns:
             SampleOutput with trajectories (N, H, obs+act) normalized (float32).
         """
@@ -193,8 +227,7 @@ class GuidedSampler:
         elif n is None or n < 1:
             raise ValueError("pass n >= 1 (number of samples) when first_obs is None")
         dev, g = self.device, self.guidance
-        temp = g.temperature if temperature is None else temperature
-        x = temp * torch.randn((n, H, C), generator=generator, device=dev)
+        x = g.temperature * torch.randn((n, H, C), generator=generator, device=dev)
         cond = first_obs is not None
         known_ch = torch.zeros((n, H, 1), device=dev)
         free = torch.ones((1, H, C), device=dev)
@@ -205,14 +238,26 @@ class GuidedSampler:
         if self._step_fn is None:
             for k in self.steps:
                 noise = torch.randn((n, H, C), generator=generator, device=dev) if k > 1 else None
-                x = self._step(x, self._levels[k], known_ch, free, self._coef[k], noise, first_obs)
+                x = self._step(x, self._levels[k], known_ch, free, self._coef[k], noise, first_obs,
+                               k in self.guided_steps)
         else:
-            # compiled: the step's scalars travel as one tensor (no recompilation per step)
+            # compiled: the step's scalars travel as one tensor (no recompilation per step; one graph
+            # for guided and one for unguided steps)
             zeros = torch.zeros((n, H, C), device=dev)
             for k in self.steps:
                 noise = torch.randn((n, H, C), generator=generator, device=dev) if k > 1 else zeros
-                x = self._compiled_step(x, self._levels[k], known_ch, free, self._coef_t[k], noise, first_obs)
+                x = self._compiled_step(x, self._levels[k], known_ch, free, self._coef_t[k], noise, first_obs,
+                                        k in self.guided_steps)
         out = SampleOutput(x)
         if return_energies:
             out.energies = self.evaluate_energies(x, 0)
         return out
+
+
+def _clip_rms(d: torch.Tensor, limit: float | None, free: torch.Tensor) -> torch.Tensor:
+    """Scale each sample's displacement d (N, H, C) so its per-entry RMS over the free entries is <= limit."""
+    if limit is None:
+        return d
+    rms = (d.pow(2).sum(dim=(1, 2)) / free.sum()).sqrt()
+    factor = (limit / rms.clamp_min(1e-12)).clamp(max=1.0)
+    return d * factor[:, None, None]

@@ -119,15 +119,98 @@ def test_same_generator_seed_gives_identical_samples():
     assert torch.equal(a, b)
 
 
-def test_temperature_scales_only_the_initial_noise():
-    # with a denoiser that returns zeros and one step, x_0 = (x_T (1 - beta/(1-abar))) / sqrt(alpha) exactly
-    sched = CosineSchedule(1)
-    s = GuidedSampler(lambda x, k, m: torch.zeros_like(x), sched, 1, 1, 1, None,
-                      GuidanceConfig(temperature=0.5, guidance_clip=None))
-    z = torch.randn((5, 1, 2), generator=torch.Generator().manual_seed(4))
+def _zero_denoiser(x, k, m):
+    return torch.zeros_like(x)
+
+
+def _affine_coefs(sched: CosineSchedule, k: int) -> tuple[float, float]:
+    """With a zero denoiser the update is x_{k-1} = a_k x_k + noise: a_k = (1 - beta/(1-abar)) / sqrt(alpha)."""
+    beta, ab, sa = float(sched.betas[k]), float(sched.abar[k]), float(sched.sqrt_alphas[k])
+    return (1 - beta / (1 - ab)) / sa, float(sched.posterior_std[k])
+
+
+def test_temperature_scales_the_initial_noise_and_every_step_noise():
+    sched = CosineSchedule(2)
+    s = GuidedSampler(_zero_denoiser, sched, 1, 1, 1, None, GuidanceConfig(temperature=0.5, guidance_clip=None))
+    gen = torch.Generator().manual_seed(4)
+    z_T, z_2 = torch.randn((5, 1, 2), generator=gen), torch.randn((5, 1, 2), generator=gen)
     x = s.sample(5, generator=torch.Generator().manual_seed(4)).trajectories
-    beta, ab, sa = sched.betas[1], sched.abar[1], sched.sqrt_alphas[1]
-    torch.testing.assert_close(x, 0.5 * z * (1 - beta / (1 - ab)) / sa)
+    a2, sig2 = _affine_coefs(sched, 2)
+    a1, _ = _affine_coefs(sched, 1)
+    torch.testing.assert_close(x, a1 * (a2 * 0.5 * z_T + 0.5 * sig2 * z_2))
+
+
+def _pull(c: float):
+    """E(x) = ||x - c||^2 / 2 per sample, so h = -grad E = c - x."""
+    return lambda x, level: 0.5 * (x - c).pow(2).flatten(1).sum(1)
+
+
+def test_mean_form_moves_the_posterior_mean_by_rho_sigma2_h():
+    sched = CosineSchedule(3)
+    rho, c = 0.7, 2.0
+    g = GuidanceConfig(temperature=0.0, guidance_clip=None, guidance_scale=rho, form="mean")
+    sampler = GuidedSampler(_zero_denoiser, sched, 1, 1, 1, {"pull": (1.0, _pull(c))}, g)
+    x = torch.zeros(())
+    var = sched.posterior_var.tolist()
+    for k in (3, 2, 1):
+        a, _ = _affine_coefs(sched, k)
+        var_g = var[k] if k > 1 else var[2]
+        x = a * x + rho * var_g * (c - x)
+    out = sampler.sample(4).trajectories
+    torch.testing.assert_close(out, torch.full((4, 1, 2), float(x)))
+
+
+def test_x0_form_moves_the_clean_estimate_and_takes_the_energy_there():
+    sched = CosineSchedule(3)
+    rho, c = 0.3, -1.5
+    seen = []
+
+    def energy(x, level):
+        seen.append(float(level))
+        return _pull(c)(x, level)
+
+    g = GuidanceConfig(temperature=0.0, guidance_clip=None, guidance_scale=rho, form="x0")
+    sampler = GuidedSampler(_zero_denoiser, sched, 1, 1, 1, {"pull": (1.0, energy)}, g)
+    out = sampler.sample(3).trajectories
+    x = 0.0
+    for k in (3, 2, 1):  # x0_hat = 0 moves to rho (c - 0); the posterior mean is taken from it
+        ab, sab, beta, sa = (float(t[k]) for t in (sched.abar, sched.sqrt_abar, sched.betas, sched.sqrt_alphas))
+        x0 = rho * c
+        x = (x + beta * (sab * x0 - x) / (1 - ab)) / sa
+    torch.testing.assert_close(out, torch.full((3, 1, 2), x))
+    assert set(seen) == {0.0}  # the energy is evaluated at the clean level only
+
+
+def test_clip_bounds_the_rms_displacement_of_the_x0_form():
+    sched = CosineSchedule(1)
+    g = GuidanceConfig(temperature=0.0, guidance_clip=0.1, guidance_scale=1.0, form="x0")
+    out = GuidedSampler(_zero_denoiser, sched, 1, 1, 1, {"pull": (1.0, _pull(5.0))}, g).sample(2).trajectories
+    # one step from x_1 = 0: x_0 equals the moved clean estimate, whose RMS is clipped to 0.1
+    torch.testing.assert_close(out, torch.full((2, 1, 2), 0.1))
+
+
+def test_stop_grad_and_skip_noisiest_leave_those_steps_unguided():
+    sched = CosineSchedule(5)
+    g = GuidanceConfig(temperature=1.0, guidance_clip=None, form="mean", stop_grad_steps=2, skip_noisiest=1)
+    sampler = GuidedSampler(_zero_denoiser, sched, 1, 1, 1, {"pull": (1.0, _pull(1.0))}, g)
+    assert sampler.guided_steps == frozenset({3, 4})
+    off = GuidanceConfig(temperature=1.0, guidance_clip=None, form="mean", stop_grad_steps=5)
+    unguided = GuidedSampler(_zero_denoiser, sched, 1, 1, 1, None, off)
+    none = GuidedSampler(_zero_denoiser, sched, 1, 1, 1, {"pull": (1.0, _pull(1.0))}, off)
+    a = none.sample(3, generator=torch.Generator().manual_seed(1)).trajectories
+    b = unguided.sample(3, generator=torch.Generator().manual_seed(1)).trajectories
+    torch.testing.assert_close(a, b)
+
+
+def test_normalized_terms_ignore_an_energy_scale():
+    sched = CosineSchedule(4)
+    big = lambda x, level: 100.0 * _pull(1.0)(x, level)  # noqa: E731
+    out = []
+    for fn in (_pull(1.0), big):
+        g = GuidanceConfig(temperature=1.0, guidance_clip=None, form="x0", normalize_terms=True, guidance_scale=0.2)
+        sampler = GuidedSampler(_zero_denoiser, sched, 2, 1, 1, {"pull": (1.0, fn)}, g)
+        out.append(sampler.sample(3, generator=torch.Generator().manual_seed(2)).trajectories)
+    torch.testing.assert_close(out[0], out[1])
 
 
 def test_schedule_step_indices_are_distinct_and_cover_every_level():
