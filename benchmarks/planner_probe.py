@@ -1,15 +1,16 @@
-"""Which part of a planner carries its score: the prior's samples, or the return energy's ranking?
+"""Which part of a planner carries its score: the prior's samples, the ranking, or the guidance?
 
     python benchmarks/planner_probe.py --task HalfCheetah-gravity-0.5 \
         --planner runs/HalfCheetah-gravity-0.5/cedge-planner-cpu-seed0/planner \
-                  runs/HalfCheetah-gravity-0.5/cedge-planner-quickstart-seed0/planner
+        --settings prior none@0/1 "all@0.03/0.05:form=x0,norm=1"
 
-Each saved planner is evaluated under each setting of --guidance (the energy terms whose gradients
-steer the sampling: none, domain, return, policy, all; default none). "none" lets only the prior
-generate and is scored two ways: candidates ranked by the return energy E2 (as the planner does)
-and no ranking (the first candidate, a plain prior sample); guided settings rank by E2. Full deterministic episodes, seeds 0..episodes-1; prints the
-normalized score of every episode and the mean. Sampling settings are the same for every planner
-(--candidates, --replan-every, --dtype), so differences come from the saved networks.
+Each saved planner is evaluated under each setting: "prior" is the prior alone (one candidate,
+no ranking), any other setting is a guidance setting in benchmarks/guidance_sweep.py's syntax
+(TERMS@SCALE/CLIP[:KEY=VALUE,...]) whose candidates are ranked by the return energy E2, as the
+planner does ("none@0/1": unguided, ranked). Full deterministic episodes, seeds
+0..episodes-1; prints the normalized score of every episode and the mean. Sampling settings are
+the same for every planner (--candidates, --replan-every, --dtype), so differences come from the
+saved networks and the settings.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ import torch
 
 import odrl_envs  # noqa: F401  (registers the worlds)
 from cedge_agent import CEDGEPlanner
-from cedge_agent.config import GuidanceConfig
+from guidance_sweep import parse_setting
 from odrl_envs.evaluation import deterministic_returns
 from odrl_envs.scores import normalized_score
 
@@ -42,27 +43,25 @@ def main() -> None:
     parser.add_argument("--candidates", type=int, default=16)
     parser.add_argument("--replan-every", type=int, default=2)
     parser.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
-    parser.add_argument("--guidance", nargs="+", default=["none"], choices=["none", "domain", "return", "policy", "all"])
+    parser.add_argument("--settings", nargs="+", default=["prior", "none@0/1"],
+                        help='"prior" or guidance settings TERMS@SCALE/CLIP[:KEY=VALUE,...]')
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     env = gymnasium.make(args.task)
     for path in args.planner:
         base = CEDGEPlanner.load(path, observation_space=env.observation_space)
-        settings = [(t, ranked) for t in args.guidance for ranked in ((True, False) if t == "none" else (True,))]
-        for terms, ranked in settings:
-            ablation = GuidanceConfig.ablation(terms)
-            guidance = dataclasses.replace(
-                base.guidance, dtype=args.dtype, n_candidates=args.candidates, compile=False,
-                use_domain=ablation.use_domain, use_return=ablation.use_return, use_policy=ablation.use_policy,
-            )
+        for text in args.settings:
+            ranked = text != "prior"
+            fields = dict(dtype=args.dtype, n_candidates=args.candidates, compile=False)
+            guidance = (parse_setting(text, dataclasses.replace(base.guidance, **fields)) if ranked
+                        else dataclasses.replace(base.guidance, **fields))
             planner = CEDGEPlanner(base.prior, base.energies if ranked else None, guidance, base.action_space,
                                    seed=0, replan_every=args.replan_every)
             started = time.perf_counter()
             scores = [episode_score(planner, args.task, seed) for seed in range(args.episodes)]
             print(
-                f"{path}: guidance {terms}, ranking {'E2' if ranked else 'none'}: "
-                f"scores {[round(s, 1) for s in scores]}, mean {np.mean(scores):.1f} "
+                f"{path}: {text}: scores {[round(s, 1) for s in scores]}, mean {np.mean(scores):.1f} "
                 f"({time.perf_counter() - started:.0f} s)",
                 flush=True,
             )

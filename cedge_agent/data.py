@@ -101,7 +101,8 @@ class SegmentDataset:
     Attributes (tensors on ``device``): ``obs``/``next_obs`` (N, obs_dim) normalized, ``act`` (N, act_dim),
     ``rew`` (N,), ``starts`` (M,) valid segment start indices, ``seg_return`` (M,) =
     sum_{t<H} gamma^t r_{start+t}, ``rtg`` (M,) = discounted return-to-go from ``start`` to the end
-    of its episode. ``content_hash`` identifies the raw data (not the normalizer).
+    of its episode, plus, for an episode cut by a time limit rather than terminated, the tail
+    gamma^L r_mean / (1 - gamma) of its mean reward r_mean (L: steps to the cut). ``content_hash`` identifies the raw data (not the normalizer).
     """
 
     def __init__(
@@ -129,8 +130,12 @@ class SegmentDataset:
         bounds = episode_bounds(np.asarray(data["terminals"]), np.asarray(data["timeouts"]))
         starts, rtg_all = [], np.zeros_like(rew)
         self.n_short_episodes = 0
+        terminals = np.asarray(data["terminals"], bool)
         for lo, hi in bounds:
-            acc = 0.0
+            # An episode cut by a time limit would have gone on: its tail is filled with the episode's
+            # mean reward, r_mean / (1 - gamma), so the return-to-go does not depend on how far the
+            # (unobservable) time limit is. An episode that terminated has no tail.
+            acc = 0.0 if terminals[hi - 1] else float(rew[lo:hi].mean()) / (1.0 - self.gamma)
             for i in range(hi - 1, lo - 1, -1):  # discounted return-to-go within the episode
                 acc = rew[i] + self.gamma * acc
                 rtg_all[i] = acc

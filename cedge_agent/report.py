@@ -110,6 +110,54 @@ def plot(table: dict[tuple[str, str], dict], path: str) -> str:
     return path
 
 
+def prior_curves(runs_dir: str) -> dict[str, list[dict[str, float]]]:
+    """Training logs of the priors below ``runs_dir`` that measured their model error:
+    prior directory name -> rows (step, loss, model_error, a0_error_k1) of the measured steps."""
+    import csv
+
+    out = {}
+    for root, _, files in sorted(os.walk(runs_dir)):
+        if "prior_train.csv" not in files:
+            continue
+        with open(os.path.join(root, "prior_train.csv"), encoding="utf-8") as f:
+            rows = [r for r in csv.DictReader(f) if r.get("model_error")]
+        if rows:
+            out[os.path.basename(root)] = [{k: float(r[k]) for k in ("step", "loss", "model_error", "a0_error_k1")}
+                                           for r in rows]
+    return out
+
+
+def plot_prior_curves(curves: dict[str, list[dict[str, float]]], path: str) -> str:
+    """Loss, model error (true-simulator RMSE of samples) and a0 error against training step, as PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    for name, rows in curves.items():
+        steps = [r["step"] for r in rows]
+        for ax, key in zip(axes, ("loss", "model_error", "a0_error_k1")):
+            ax.plot(steps, [r[key] for r in rows], marker="o", markersize=3, label=name)
+    for ax, title in zip(axes, ("training loss", "model error (RMSE of s' vs the source simulator)",
+                                "a0 error at k = 1 (MSE)")):
+        ax.set_title(title, fontsize=9)
+        ax.set_xlabel("step")
+    axes[1].legend(fontsize=7)
+    fig.tight_layout()
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
+    plt.close(fig)
+    return path
+
+
+def _prior_table(curves: dict[str, list[dict[str, float]]]) -> str:
+    lines = ["| prior | steps | loss | model error | a0 error (k = 1) |", "|---|---|---|---|---|"]
+    for name, rows in curves.items():
+        r = rows[-1]
+        lines.append(f"| {name} | {r['step']:.0f} | {r['loss']:.4f} | {r['model_error']:.3f} | {r['a0_error_k1']:.4f} |")
+    return "\n".join(lines)
+
+
 def _stage_table(results: list[dict]) -> str:
     stages = sorted({s for r in results for s in r["stages"]})
     if not stages:
@@ -170,6 +218,11 @@ def build_report(runs_dir: str, out_dir: str | None = None) -> tuple[str, str]:
     quality = _quality_table(results)
     if quality:
         parts += ["", "## Synthetic data: mean target-dynamics error of transitions", "", quality]
+    curves = prior_curves(runs_dir)
+    if curves:
+        curve_png = plot_prior_curves(curves, os.path.join(out_dir, "prior_model_error.png"))
+        parts += ["", "## Priors: model error during training", "", _prior_table(curves), "",
+                  f"![prior model error]({os.path.basename(curve_png)})"]
     parts += ["", f"![scores]({os.path.basename(png)})", ""]
     md_path = atomic_write_text(os.path.join(out_dir, "report.md"), "\n".join(parts))
     return md_path, png

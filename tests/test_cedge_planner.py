@@ -180,3 +180,18 @@ def test_failed_compilation_falls_back_to_eager_once(planner):
     assert [str(w.message).count("no C++ compiler") for w in caught if w.category is RuntimeWarning] == [1]
     assert broken.compile_failed and broken._step_fn is None
     torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
+
+
+def test_a_planner_without_a_ranking_energy_draws_one_candidate_per_env(planner):
+    p, _, src = planner
+    bare = CEDGEPlanner(p.prior, None, p.guidance, p.action_space, seed=0)
+    sizes = []
+    sample = bare.sampler.sample
+
+    def spy(*args, **kwargs):
+        sizes.append(kwargs["first_obs"].shape[0])
+        return sample(*args, **kwargs)
+
+    bare.sampler.sample = spy
+    bare.predict(src["observations"][:3])
+    assert p.guidance.n_candidates > 1 and sizes == [3]

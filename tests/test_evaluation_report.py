@@ -88,3 +88,21 @@ def test_report_aggregates_mean_and_std_over_seeds(tmp_path):
 def test_report_without_runs_says_what_to_do(tmp_path):
     with pytest.raises(FileNotFoundError, match="evaluate.py"):
         build_report(str(tmp_path))
+
+
+def test_report_tables_and_plots_the_priors_model_error_curves(tmp_path):
+    from cedge_agent.report import prior_curves
+
+    prior_dir = tmp_path / "priors" / "HalfCheetah-source-abc"
+    prior_dir.mkdir(parents=True)
+    (prior_dir / "prior_train.csv").write_text(
+        "step,loss,lr,model_error,a0_error_k1\n50,0.5,1e-3,,\n100,0.4,1e-3,0.9,0.02\n150,0.3,1e-4,,\n200,0.2,0,0.7,0.01\n")
+    curves = prior_curves(str(tmp_path))
+    assert curves == {"HalfCheetah-source-abc": [
+        {"step": 100.0, "loss": 0.4, "model_error": 0.9, "a0_error_k1": 0.02},
+        {"step": 200.0, "loss": 0.2, "model_error": 0.7, "a0_error_k1": 0.01}]}
+    _fake_run(str(tmp_path), "a", "HalfCheetah-gravity-0.5", "iql", [[5.0]])
+    md, _ = build_report(str(tmp_path))
+    text = open(md).read()
+    assert "| HalfCheetah-source-abc | 200 | 0.2000 | 0.700 | 0.0100 |" in text
+    assert os.path.getsize(tmp_path / "prior_model_error.png") > 1000

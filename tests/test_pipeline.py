@@ -166,3 +166,16 @@ def test_bad_input_fails_clearly_and_overwrites_nothing(workspace, capsys):
     code = train_cli.main(["--task", TASK, "--method", "iql", "--preset", "smoke", "--set", "iql.nonexistent=1",
                            "--run-dir", str(workspace / "bad-override")])
     assert code == 2 and "has no field 'nonexistent'" in capsys.readouterr().err
+
+
+def test_diffuser_guides_by_a_return_to_go_value_in_diffusers_form():
+    from cedge_agent.pipeline import RunSpec, resolve_config
+
+    for task, scale, stop in (("HalfCheetah-gravity-0.5", 0.001, 4), ("Hopper-gravity-0.5", 0.1, 2)):
+        config = resolve_config(RunSpec(task=task, method="diffuser", preset="cpu"))
+        g = config.cedge.guidance
+        assert (g.use_domain, g.use_return, g.use_policy) == (False, True, False)
+        assert (g.form, g.guidance_scale, g.stop_grad_steps, g.guidance_clip, g.temperature) == ("mean", scale, stop, None, 1.0)
+        assert config.cedge.energy.return_target == "rtg"
+    cedge = resolve_config(RunSpec(task="HalfCheetah-gravity-0.5", method="cedge-planner", preset="cpu")).cedge.guidance
+    assert cedge.use_domain and cedge.use_return and cedge.use_policy
