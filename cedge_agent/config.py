@@ -268,7 +268,12 @@ def make_config(preset: str = "paper", robot: str = "HalfCheetah", seed: int = 0
         # its gradient at 640 samples drops 70 -> 32 ms (fp32), 49 -> 32 ms (bf16); it ranks the 64
         # candidates and guides, the prior (full width) still generates. The paper preset keeps 32.
         energy = dataclasses.replace(energy, return_base_channels=16)
-        guidance = dataclasses.replace(guidance, dtype="bfloat16")
+        # The paper's form at a tenth of its strength, the drift clipped to a tenth of the score's norm:
+        # chosen on HalfCheetah-gravity-0.5 (benchmarks/guidance_sweep.py, docs/RESULTS.md), the only
+        # setting measured whose guided and guided + filtered samples are not less physical than the
+        # prior's own; every stronger setting, in every form, fools the domain classifiers and
+        # raises the target-dynamics error.
+        guidance = dataclasses.replace(guidance, dtype="bfloat16", guidance_scale=0.1, guidance_clip=0.1)
     elif preset == "smoke":
         prior = dataclasses.replace(
             prior, base_channels=8, time_emb_dim=8, n_groups=4, steps=60, batch_size=32,
