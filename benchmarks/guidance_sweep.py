@@ -28,6 +28,7 @@ import torch
 from cedge_agent.config import GuidanceConfig
 from cedge_agent.diffusion import TrajectoryPrior
 from cedge_agent.energies import EnergySet
+from cedge_agent.prior_quality import replayed_gap
 from cedge_agent.sampler import GuidedSampler
 from cedge_agent.synthetic import dynamics_error, segments_to_transitions, two_stage_filter
 
@@ -107,9 +108,7 @@ def main() -> None:
         from odrl_envs import datasets
 
         src = datasets.load(args.task, kind="source", n_transitions=args.source)
-        err = dynamics_error(args.task, {k: np.asarray(src[k]) for k in ("observations", "actions", "next_observations")},
-                             seed=args.seed)
-        print(f"{'source data replayed in the target':44s} {err['mean_rmse']:9.3f}")
+        print(f"{'source data replayed in the target':44s} {replayed_gap(args.task, src, seed=args.seed):9.3f}")
 
 
 if __name__ == "__main__":

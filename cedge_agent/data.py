@@ -102,7 +102,8 @@ class SegmentDataset:
     ``rew`` (N,), ``starts`` (M,) valid segment start indices, ``seg_return`` (M,) =
     sum_{t<H} gamma^t r_{start+t}, ``rtg`` (M,) = discounted return-to-go from ``start`` to the end
     of its episode, plus, for an episode cut by a time limit rather than terminated, the tail
-    gamma^L r_mean / (1 - gamma) of its mean reward r_mean (L: steps to the cut). ``content_hash`` identifies the raw data (not the normalizer).
+    gamma^L r_mean / (1 - gamma) of its mean reward r_mean (L: steps to the cut). ``content_hash``
+    identifies the raw data (not the normalizer).
     """
 
     def __init__(

@@ -62,14 +62,10 @@ class PriorProbe:
     def segment_error(self, observations: np.ndarray, actions: np.ndarray) -> float:
         """Mean RMSE of the transitions inside env-scale segments (B, H, obs), (B, H, act) against
         the true simulator of ``task``, over the transitions whose state is exact."""
-        from cedge_agent.synthetic import segments_to_transitions
-        from odrl_envs.dynamics import TrueDynamics
+        from cedge_agent.synthetic import dynamics_error, segments_to_transitions
 
-        if getattr(self, "_dynamics", None) is None:
-            self._dynamics = TrueDynamics(self.task)
         tr = segments_to_transitions(observations, actions)
-        err = self._dynamics.transition_errors(tr["observations"], tr["actions"], tr["next_observations"])
-        return float(err.rmse[err.exact].mean()) if err.exact.any() else float("nan")
+        return float(dynamics_error(self.task, tr, max_transitions=len(tr["observations"]))["mean_rmse"])
 
     @torch.no_grad()
     def a0_error_k1(self, prior: TrajectoryPrior) -> float:

@@ -124,7 +124,7 @@ class GuidedSampler:
     def _term_grads(self, x: torch.Tensor, level: torch.Tensor, functional: bool) -> torch.Tensor:
         """-grad_x of the weighted energy, each term's gradient first scaled to unit per-entry RMS
         per sample when ``normalize_terms`` (then only the weights l_i set the terms' balance)."""
-        terms = [(w, fn) for w, fn in self.active] if self.guidance.normalize_terms else [(1.0, self.total_energy)]
+        terms = list(self.active) if self.guidance.normalize_terms else [(1.0, self.total_energy)]
         out = torch.zeros_like(x, dtype=torch.float32)
         for w, fn in terms:
             def energy_sum(xx: torch.Tensor, fn=fn) -> torch.Tensor:
@@ -155,7 +155,6 @@ class GuidedSampler:
         guidance variance); ``guide``: whether this step is guided."""
         sab, one_m_ab, beta, sqrt_a, noise_std, var_g = coef
         g = self.guidance
-        guide = guide and bool(self.active)
         with self._autocast():
             x0 = self.denoise(x, level, known_ch).float()
         if guide and g.form == "mean":
