@@ -531,23 +531,6 @@ def load_agent(path: str, device: str = "cpu"):
         return CEDGEPlanner.load(path, device=device)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"no model at {path}; pass a CEDGE planner directory or an SB3 model zip")
+    from cedge_agent.sb3_zip import load_sb3_zip
+
     return load_sb3_zip(path, device)
-
-
-def load_sb3_zip(path: str, device: str = "cpu"):
-    """Open an SB3 model zip with the algorithm class named in it (SAC, TD3, DDPG, PPO, A2C)."""
-    import zipfile
-
-    import stable_baselines3 as sb3
-
-    try:
-        with zipfile.ZipFile(path) as zf:
-            data = json.loads(zf.read("data"))
-    except (zipfile.BadZipFile, KeyError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{path} is not a Stable-Baselines3 model zip ({exc})") from None
-    module = str(data.get("policy_class", {}).get("__module__", ""))
-    for name in ("sac", "td3", "ddpg", "ppo", "a2c"):
-        if f"stable_baselines3.{name}." in module:
-            return getattr(sb3, name.upper()).load(path, device=device)
-    raise ValueError(f"{path}: cannot tell which SB3 algorithm saved it (policy module {module!r}); load it yourself "
-                     "and pass it to odrl_envs.evaluation.evaluate")
