@@ -74,17 +74,19 @@ def main(argv=None) -> int:
         args = p.parse_args(argv[1:])
         handler = _report
     else:
+        from cedge_agent.validation import cli_int
+
         p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
                                     formatter_class=argparse.RawDescriptionHelpFormatter)
         p.add_argument("--run", default=None, help="a run directory made by train.py")
         p.add_argument("--model", default=None, help="an SB3 model zip or a CEDGE planner directory")
         p.add_argument("--task", default=None, help="target world id (default: the run's task)")
-        p.add_argument("--episodes", type=int, default=10, help="episodes per seed")
-        p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-        p.add_argument("--n-envs", type=int, default=5, help="vectorized envs")
+        p.add_argument("--episodes", type=cli_int(1, 100_000), default=10, help="episodes per seed")
+        p.add_argument("--seeds", type=cli_int(0, 2**31 - 1), nargs="+", default=[0, 1, 2])
+        p.add_argument("--n-envs", type=cli_int(1, 256), default=5, help="vectorized envs")
         p.add_argument("--stochastic", action="store_true", help="sample actions instead of deterministic ones")
         p.add_argument("--device", default="cpu")
-        p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+        p.add_argument("--threads", type=cli_int(1, 512), default=1, help="torch CPU threads")
         p.add_argument("--out", default=None, help="results directory (default RUN/eval or next to the model)")
         args = p.parse_args(argv)
         handler = _evaluate

@@ -20,6 +20,7 @@ import time
 
 def build_parser() -> argparse.ArgumentParser:
     from cedge_agent.pipeline import DATA_CHOICES, GUIDANCE_CHOICES, METHODS, PRESETS
+    from cedge_agent.validation import cli_int
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -28,13 +29,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", default="source+target", choices=DATA_CHOICES, help="datasets for --method iql")
     p.add_argument("--guidance", default="all", choices=GUIDANCE_CHOICES, help="energy terms (the paper's ablations)")
     p.add_argument("--preset", default="cpu", choices=PRESETS)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=cli_int(0, 2**31 - 1), default=0)
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
     p.add_argument("--run-dir", default=None, help="default runs/TASK/METHOD-PRESET-seedN")
     p.add_argument("--prior-cache", default=os.path.join("runs", "priors"), help="shared per-robot priors")
     p.add_argument("--set", nargs="*", default=[], metavar="SECTION.FIELD=VALUE", help="config overrides")
     p.add_argument("--no-eval", action="store_true", help="stop after training (evaluate later with evaluate.py)")
-    p.add_argument("--threads", type=int, default=1,
+    p.add_argument("--threads", type=cli_int(1, 512), default=1,
                    help="torch CPU threads (default 1: these small networks ran several times slower with 2 "
                         "threads on a 2-core machine that had other work)")
     p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")

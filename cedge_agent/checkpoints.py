@@ -23,11 +23,44 @@ def save_json(path: str, obj: Any) -> None:
     atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True))
 
 
+MAX_JSON_BYTES = 64 * 2**20  # metadata files are kilobytes; refuse to parse anything huge
+
+
 def load_json(path: str) -> Any:
+    """A JSON file, refused with one line naming it when missing, huge or malformed."""
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{path}: file not found (expected a JSON file written by cedge_agent)")
-    with open(path, encoding="utf-8") as f:
-        return json.load(f)
+    size = os.path.getsize(path)
+    if size > MAX_JSON_BYTES:
+        raise ValueError(f"{path}: {size / 2**20:.0f} MiB is too large for a metadata file (limit "
+                         f"{MAX_JSON_BYTES / 2**20:.0f} MiB); not a file cedge_agent wrote")
+    try:
+        with open(path, encoding="utf-8") as f:
+            return json.load(f)
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc}); the file is damaged, re-save or retrain it") from None
+
+
+def config_from_dict(build: Any, d: Any, where: str) -> Any:
+    """A config read from a file: ``build(**d)`` for a dataclass, ``build(d)`` for a converter
+    function; every error names the file."""
+    if not isinstance(d, dict):
+        raise ValueError(f"{where}: the config is not a JSON object")
+    try:
+        return build(**d) if isinstance(build, type) else build(d)
+    except (TypeError, KeyError) as exc:  # unknown or missing fields
+        raise ValueError(f"{where}: the config does not fit {getattr(build, '__name__', build)} ({exc}); "
+                         "written by another version?") from None
+    except ValueError as exc:
+        raise ValueError(f"{where}: {exc}") from None
+
+
+def meta_int(meta: Any, key: str, where: str, lo: int = 1, hi: int = 4096) -> int:
+    """An integer entry of a metadata dict, within sanity bounds, before anything is sized by it."""
+    v = meta.get(key) if isinstance(meta, dict) else None
+    if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+        raise ValueError(f"{where}: {key} must be an integer in [{lo}, {hi}], got {v!r}; the file is damaged")
+    return v
 
 
 def save_tensors(path: str, tensors: Mapping[str, torch.Tensor]) -> None:
@@ -40,7 +73,10 @@ def load_tensors(path: str, device: str | torch.device = "cpu") -> dict[str, tor
     """Load a safetensors file and check every floating tensor is finite."""
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{path}: tensor file not found (expected a .safetensors written by cedge_agent)")
-    tensors = load_file(path, device=str(device))
+    try:
+        tensors = load_file(path, device=str(device))
+    except Exception as exc:  # safetensors raises its own error type for a bad header or truncation
+        raise ValueError(f"{path}: not a readable safetensors file ({exc}); the file is damaged, re-save or retrain it") from None
     for k, v in tensors.items():
         if v.is_floating_point() and not torch.isfinite(v).all():
             raise ValueError(f"{path}: tensor {k!r} holds non-finite values; the file is corrupt, retrain or re-save it")

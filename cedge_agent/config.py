@@ -18,6 +18,12 @@ import json
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+from cedge_agent.validation import (
+    DTYPE, INTERVAL, SEED, STEPS, boolean, check_fields, int_tuple, integer, number, number_tuple, one_of, optional,
+)
+
+MAX_CHANNELS = 1024  # widest U-Net layer a config may ask for (the paper's widest is 256)
+
 PRESETS = ("paper", "cpu", "smoke")
 
 # robot -> (horizon H, channel multipliers)
@@ -66,6 +72,27 @@ class PriorConfig:
     model_error_every: int = 0
     model_error_states: int = 256
 
+    def __post_init__(self) -> None:
+        check_fields(self, {
+            "horizon": integer(2, 1024), "dim_mults": int_tuple(1, 16, 1, 6), "base_channels": integer(1, 512),
+            "time_emb_dim": integer(1, 1024), "kernel_size": integer(1, 31), "n_groups": integer(1, 256),
+            "n_timesteps": integer(1, 1000), "cosine_s": number(0, 1, lo_open=True), "uncond_prob": number(0, 1),
+            "lr": number(0, 1, lo_open=True), "weight_decay": number(0, 10), "betas": number_tuple(2, 0, 1, hi_open=True),
+            "batch_size": integer(1, 65_536), "steps": STEPS, "ema_decay": number(0, 1),
+            "grad_clip": optional(number(0, 1e6, lo_open=True)), "log_every": INTERVAL, "ckpt_every": INTERVAL,
+            "dtype": DTYPE, "warmup_steps": integer(0, 100_000_000), "lr_final_ratio": number(0, 1),
+            "action_weight": number(0, 10_000, lo_open=True), "model_error_every": integer(0, 100_000_000),
+            "model_error_states": integer(1, 100_000),
+        })
+        widths = self.channels()
+        if max(widths) > MAX_CHANNELS:
+            raise ValueError(f"PriorConfig: base_channels {self.base_channels} x dim_mults {list(self.dim_mults)} gives "
+                             f"a {max(widths)}-channel layer (limit {MAX_CHANNELS}); lower base_channels")
+        if self.kernel_size % 2 == 0:
+            raise ValueError(f"PriorConfig: kernel_size must be odd (same-length convolutions), got {self.kernel_size}")
+        if any(w % self.n_groups for w in widths):
+            raise ValueError(f"PriorConfig: n_groups {self.n_groups} must divide every channel width {list(widths)}")
+
     def channels(self) -> tuple[int, ...]:
         """Compounded channel widths, e.g. (32, 128, 256)."""
         return self.channels_from(self.base_channels)
@@ -101,6 +128,18 @@ class EnergyConfig:
     policy_max_log_std: float = 2.0
     log_every: int = 100
     ckpt_every: int = 5_000
+
+    def __post_init__(self) -> None:
+        check_fields(self, {
+            "hidden": integer(1, 4096), "return_kernel_size": integer(1, 31),
+            "return_base_channels": optional(integer(1, 512)), "gamma": number(0, 1), "return_target": one_of("segment", "rtg"),
+            "lr": number(0, 1, lo_open=True), "weight_decay": number(0, 10), "batch_size": integer(2, 65_536),
+            "steps": STEPS, "policy_min_log_std": number(-20, 5), "policy_max_log_std": number(-20, 5),
+            "log_every": INTERVAL, "ckpt_every": INTERVAL,
+        })
+        if self.policy_min_log_std >= self.policy_max_log_std:
+            raise ValueError(f"EnergyConfig: policy_min_log_std ({self.policy_min_log_std}) must be below "
+                             f"policy_max_log_std ({self.policy_max_log_std})")
 
 
 @dataclass(frozen=True)
@@ -151,6 +190,17 @@ class GuidanceConfig:
     # that dominates on CPU); compiles once per batch size; eager with a warning if it fails
     compile: bool = False
 
+    def __post_init__(self) -> None:
+        weight = number(0, 1e6)
+        check_fields(self, {
+            "use_domain": boolean, "use_return": boolean, "use_policy": boolean, "lambda_domain": weight,
+            "lambda_return": weight, "lambda_policy": weight, "guidance_scale": weight,
+            "guidance_clip": optional(number(0, 1e6, lo_open=True)), "form": one_of("score", "mean", "x0"),
+            "normalize_terms": boolean, "stop_grad_steps": integer(0, 1000), "skip_noisiest": integer(0, 1000),
+            "temperature": number(0, 10, lo_open=True), "policy_state_grad": boolean,
+            "n_candidates": integer(1, 4096), "dtype": DTYPE, "compile": boolean,
+        })
+
     @classmethod
     def ablation(cls, name: str, **kw: Any) -> "GuidanceConfig":
         """The paper's ablations: none / domain / return / policy / all."""
@@ -177,6 +227,9 @@ class CEDGEConfig:
     energy: EnergyConfig = field(default_factory=EnergyConfig)
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        check_fields(self, {"robot": one_of(*ROBOT_ARCH), "preset": one_of(*PRESETS), "seed": SEED})
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)

@@ -11,9 +11,11 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import json
 import math
 import os
 from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 import torch
@@ -22,8 +24,8 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from cedge_agent.checkpoints import (
-    CsvLog, check_state_dict, hash_tensors, load_json, load_tensors, load_training_state, save_json,
-    save_tensors, save_training_state,
+    CsvLog, check_state_dict, config_from_dict, hash_tensors, load_json, load_tensors, load_training_state,
+    meta_int, save_json, save_tensors, save_training_state,
 )
 from cedge_agent.config import CEDGEConfig, PriorConfig, prior_config_from_dict
 from cedge_agent.data import GaussianNormalizer, SegmentDataset
@@ -152,10 +154,15 @@ class TrajectoryPrior(nn.Module):
         meta = load_json(os.path.join(directory, PRIOR_JSON))
         if meta.get("kind") != "cedge-prior":
             raise ValueError(f"{directory}: not a CEDGE prior (kind={meta.get('kind')!r})")
+        where = os.path.join(directory, PRIOR_JSON)
+        # config and sizes validated before any tensor is read or any network allocated
+        config = config_from_dict(prior_config_from_dict, meta.get("config"), where)
+        obs_dim, act_dim = meta_int(meta, "obs_dim", where), meta_int(meta, "act_dim", where)
         tensors = load_tensors(os.path.join(directory, PRIOR_TENSORS))
+        if "norm_mean" not in tensors or "norm_std" not in tensors:
+            raise ValueError(f"{directory}/{PRIOR_TENSORS}: no normalizer tensors; not a CEDGE prior")
         norm = GaussianNormalizer(tensors["norm_mean"], tensors["norm_std"])
-        prior = cls(prior_config_from_dict(meta["config"]), meta["obs_dim"], meta["act_dim"], norm,
-                    meta.get("data_hash", ""), meta.get("steps_trained", 0))
+        prior = cls(config, obs_dim, act_dim, norm, meta.get("data_hash", ""), meta.get("steps_trained", 0))
         check_state_dict(prior, tensors, f"{directory}/{PRIOR_TENSORS}")
         prior.load_state_dict(tensors)
         if prior.content_hash() != meta["content_hash"]:
@@ -217,6 +224,23 @@ def _ema_update(ema: nn.Module, model: nn.Module, decay: float, n: int) -> None:
             be.copy_(bm)
 
 
+def prior_ident(config: CEDGEConfig, data_hash: str, total: int) -> dict:
+    """The resume identity of a prior's training."""
+    return {"prior": json.loads(json.dumps(config.to_dict()["prior"])), "robot": config.robot, "seed": config.seed, "data_hash": data_hash,
+            "total": total}
+
+
+def normalize_ident(stored: Any, part: str) -> Any:
+    """A stored resume identity in today's form; identities of earlier versions held the whole CEDGE
+    config as JSON, of which only the ``part`` section (and robot and seed) identify the training."""
+    if isinstance(stored, dict) and "config" in stored:
+        cfg = json.loads(stored["config"])
+        rest = {k: v for k, v in stored.items() if k != "config"}
+        return {part: cfg[part], "robot": cfg["robot"], "seed": cfg["seed"], **rest} if part == "prior" else \
+            {part: cfg[part], "seed": cfg["seed"], **rest}
+    return stored
+
+
 def train_prior(
     source: SegmentDataset | Mapping[str, np.ndarray],
     config: CEDGEConfig,
@@ -257,12 +281,14 @@ def train_prior(
     gen.manual_seed(config.seed)
     ckpt_path = os.path.join(run_dir, "prior_ckpt.pt")
     start = 0
-    ident = {"config": config.to_json(), "data_hash": source.content_hash, "total": total}
+    # what the weights are a function of: the prior's own config, robot, seed and data; not the
+    # energies' or guidance's settings, so every run that needs this prior can resume it
+    ident = prior_ident(config, source.content_hash, total)
     if resume and os.path.isfile(ckpt_path):
         st = load_training_state(ckpt_path, device)
-        if st["ident"] != ident:
-            raise ValueError(f"{ckpt_path}: checkpoint is from another config/dataset/step budget; "
-                             "use a fresh run_dir or resume=False")
+        if normalize_ident(st.get("ident"), "prior") != ident:
+            raise ValueError(f"{ckpt_path}: this checkpoint is of another prior config, dataset or step budget; "
+                             "delete the file to train this prior from the start")
         prior.load_state_dict(st["model"])
         ema.load_state_dict(st["ema"])
         opt.load_state_dict(st["opt"])

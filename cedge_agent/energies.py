@@ -21,6 +21,8 @@ energies (B,); lower is better. Guidance uses h = -grad_x E.
 from __future__ import annotations
 
 import dataclasses
+import json
+import math
 import os
 from collections.abc import Mapping
 
@@ -31,12 +33,12 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from cedge_agent.checkpoints import (
-    CsvLog, check_state_dict, hash_tensors, load_json, load_tensors, load_training_state, save_json,
-    save_tensors, save_training_state,
+    CsvLog, check_state_dict, config_from_dict, hash_tensors, load_json, load_tensors, load_training_state,
+    meta_int, save_json, save_tensors, save_training_state,
 )
 from cedge_agent.config import CEDGEConfig, EnergyConfig
 from cedge_agent.data import SegmentDataset
-from cedge_agent.diffusion import TrajectoryPrior, first_state_mask
+from cedge_agent.diffusion import TrajectoryPrior, normalize_ident, first_state_mask
 from cedge_agent.nets import GaussianPolicy, HalfUnet, mlp
 
 ENERGY_JSON, ENERGY_TENSORS = "energies.json", "energies.safetensors"
@@ -165,13 +167,15 @@ class EnergySet(nn.Module):
         meta = load_json(os.path.join(directory, ENERGY_JSON))
         if meta.get("kind") != "cedge-energies":
             raise ValueError(f"{directory}: not a CEDGE energy set (kind={meta.get('kind')!r})")
-        if meta["obs_dim"] != prior.obs_dim or meta["act_dim"] != prior.act_dim:
+        where = os.path.join(directory, ENERGY_JSON)
+        config = config_from_dict(EnergyConfig, meta.get("config"), where)
+        if meta_int(meta, "obs_dim", where) != prior.obs_dim or meta_int(meta, "act_dim", where) != prior.act_dim:
             raise ValueError(f"{directory}: energies are for obs_dim={meta['obs_dim']}, act_dim={meta['act_dim']} "
                              f"but the prior has obs_dim={prior.obs_dim}, act_dim={prior.act_dim}")
-        if meta["prior_hash"] != prior.content_hash():
+        if meta.get("prior_hash") != prior.content_hash():
             raise ValueError(f"{directory}: energies were trained against prior {meta['prior_hash']}, "
                              f"not against the given prior {prior.content_hash()}; load the matching prior or retrain")
-        es = cls(EnergyConfig(**meta["config"]), prior, meta["source_hash"], meta["target_hash"],
+        es = cls(config, prior, meta.get("source_hash", ""), meta.get("target_hash", ""),
                  meta.get("task", ""), meta.get("steps_trained", 0))
         tensors = load_tensors(os.path.join(directory, ENERGY_TENSORS))
         check_state_dict(es, tensors, f"{directory}/{ENERGY_TENSORS}")
@@ -246,14 +250,16 @@ def train_energies(
     gen = torch.Generator(device=device)
     gen.manual_seed(config.seed + 1)
     ckpt_path = os.path.join(run_dir, "energies_ckpt.pt")
-    ident = {"config": config.to_json(), "prior_hash": es.prior_hash, "source_hash": src.content_hash,
-             "target_hash": trg.content_hash, "total": total}
+    # the energies' own config, the prior and the data; not the guidance settings, so every method
+    # and ablation on this target can resume the same training
+    ident = {"energy": json.loads(json.dumps(config.to_dict()["energy"])), "seed": config.seed,
+             "prior_hash": es.prior_hash, "source_hash": src.content_hash, "target_hash": trg.content_hash, "total": total}
     start = 0
     if resume and os.path.isfile(ckpt_path):
         st = load_training_state(ckpt_path, device)
-        if st["ident"] != ident:
-            raise ValueError(f"{ckpt_path}: checkpoint is from another config/prior/dataset/step budget; "
-                             "use a fresh run_dir or resume=False")
+        if normalize_ident(st.get("ident"), "energy") != ident:
+            raise ValueError(f"{ckpt_path}: this checkpoint is of another energy config, prior, dataset or step "
+                             "budget; delete the file to train these energies from the start")
         es.load_state_dict(st["model"])
         opt.load_state_dict(st["opt"])
         gen.set_state(st["gen"].cpu())
@@ -282,6 +288,9 @@ def train_energies(
         done = step + 1
         if done % ec.log_every == 0 or done == total:
             v = (acc / n_acc).tolist()  # host sync only at logging time
+            if not all(math.isfinite(x) for x in v):  # stop before NaN weights reach a checkpoint or the cache
+                raise FloatingPointError(f"energy training: losses (domain, return, policy) are {v} by step {done}; "
+                                         f"lower cedge.energy.lr (now {ec.lr:g})")
             log.write(step=done, domain_loss=f"{v[0]:.6f}", return_loss=f"{v[1]:.6f}", policy_nll=f"{v[2]:.6f}")
             bar.set_postfix(dom=f"{v[0]:.3f}", ret=f"{v[1]:.3f}", pol=f"{v[2]:.3f}")
             acc.zero_()

@@ -42,6 +42,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from cedge_agent.validation import check_fields
 from odrl_envs.atomic import atomic_write, atomic_write_json
 
 CHECKPOINT_FORMAT = "cedge-iql-v2"  # v2: twin Q stored as batched (2, out, in) weights
@@ -82,6 +83,7 @@ class IQLConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
+        check_fields(self, {})  # every float finite
         checks = {
             "hidden_dim": self.hidden_dim > 0,
             "lr": self.lr > 0,

@@ -32,6 +32,7 @@ from cedge_agent.iql import IQLConfig
 from cedge_agent.rewards import RewardConfig
 from cedge_agent.runs import Run, sha256_json
 from cedge_agent.synthetic import SyntheticConfig
+from cedge_agent.validation import SEED, boolean, check_fields, integer, optional
 
 METHODS = ("cedge-planner", "cedge-policy", "diffuser", "iql")
 GUIDANCE_CHOICES = ("all", "none", "domain", "return", "policy")
@@ -48,6 +49,11 @@ class DataConfig:
     target_finetune_steps: int = 15_000
     seed: int = 0  # the datasets are the benchmark's: one fixed seed, whatever the run's seed
 
+    def __post_init__(self) -> None:
+        n = integer(1, 100_000_000)
+        check_fields(self, {"source_transitions": n, "target_transitions": n,
+                            "target_finetune_steps": integer(0, 100_000_000), "seed": SEED})
+
 
 @dataclass(frozen=True)
 class EvalConfig:
@@ -59,6 +65,10 @@ class EvalConfig:
     # None: the benchmark's 1000-step episodes. A shorter limit gives scores that are NOT
     # comparable with ODRL's table; only the smoke preset uses one, to keep tests fast.
     max_episode_steps: int | None = None
+
+    def __post_init__(self) -> None:
+        check_fields(self, {"episodes": integer(1, 100_000), "n_envs": integer(1, 256),
+                            "planner_episodes": integer(1, 100_000), "max_episode_steps": optional(integer(1, 1_000_000))})
 
 
 @dataclass(frozen=True)
@@ -76,6 +86,12 @@ class PipelineConfig:
     # The planner executes this many actions of each chosen segment before planning again
     # (1 = every step, the paper's MPC).
     planner_replan_every: int = 1
+
+    def __post_init__(self) -> None:
+        check_fields(self, {"iql_reward_normalization": boolean, "planner_replan_every": integer(1, 1024)})
+        if self.planner_replan_every > self.cedge.prior.horizon:
+            raise ValueError(f"PipelineConfig: planner_replan_every {self.planner_replan_every} exceeds the plan's "
+                             f"horizon cedge.prior.horizon={self.cedge.prior.horizon}; a plan holds that many actions")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -198,10 +214,20 @@ def _replace_path(obj: Any, parts: list[str], value: str, full: str) -> Any:
             new = _coerce(value, names[head].type, current)
         except (ValueError, TypeError) as exc:
             raise ValueError(f"override {full!r}: cannot use {value!r} for {head} (now {current!r}): {exc}") from None
-        return dataclasses.replace(obj, **{head: new})
+        return _replace_checked(obj, head, new, full)
     if not dataclasses.is_dataclass(current):
         raise ValueError(f"override {full!r}: {head} is a value, not a section")
-    return dataclasses.replace(obj, **{head: _replace_path(current, parts[1:], value, full)})
+    return _replace_checked(obj, head, _replace_path(current, parts[1:], value, full), full)
+
+
+def _replace_checked(obj: Any, name: str, value: Any, full: str) -> Any:
+    """dataclasses.replace, its validation error prefixed with the override that caused it."""
+    try:
+        return dataclasses.replace(obj, **{name: value})
+    except ValueError as exc:
+        if str(exc).startswith("override "):
+            raise
+        raise ValueError(f"override {full!r}: {exc}") from None
 
 
 # ------------------------------------------------------------------------------------------------
@@ -254,7 +280,19 @@ def resolve_config(spec: RunSpec, overrides: list[str] | None = None) -> Pipelin
         g = dataclasses.replace(g, use_domain=ablation.use_domain, use_return=ablation.use_return,
                                 use_policy=ablation.use_policy)
     config = dataclasses.replace(config, cedge=dataclasses.replace(config.cedge, guidance=g))
-    return apply_overrides(config, overrides or [])
+    config = apply_overrides(config, overrides or [])
+    check_task_config(config, spec.task)
+    return config
+
+
+def check_task_config(config: PipelineConfig, task: str) -> None:
+    """Fields that must agree with the task: today the robot the CEDGE config was built for."""
+    from cedge_agent.config import robot_of
+
+    robot = robot_of(task)
+    if config.cedge.robot != robot:
+        raise ValueError(f"cedge.robot={config.cedge.robot!r} contradicts the task {task} (a {robot}); "
+                         "leave cedge.robot to the preset")
 
 
 def check_device(device: str) -> str:
@@ -309,6 +347,7 @@ class Pipeline:
         self.spec = dataclasses.replace(spec, task=resolve_task_id(spec.task))
         if self.spec.task.endswith("-source"):
             raise ValueError(f"--task {spec.task}: a run needs a target world (e.g. HalfCheetah-gravity-0.5), not a source world")
+        check_task_config(config, self.spec.task)
         self.config = config
         self.device = check_device(device)
         self.prior_cache = os.path.abspath(prior_cache)

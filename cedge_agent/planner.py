@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-from cedge_agent.checkpoints import load_json, save_json
+from cedge_agent.checkpoints import config_from_dict, load_json, meta_int, save_json
 from cedge_agent.config import GuidanceConfig
 from cedge_agent.diffusion import TrajectoryPrior
 from cedge_agent.energies import EnergySet
@@ -169,19 +169,31 @@ class CEDGEPlanner:
         meta = load_json(os.path.join(path, PLANNER_JSON))
         if meta.get("kind") != "cedge-planner":
             raise ValueError(f"{path}: not a CEDGE planner directory (kind={meta.get('kind')!r})")
-        if observation_space is not None and tuple(observation_space.shape) != (meta["obs_dim"],):
-            raise ValueError(f"{path}: planner is for observations of size {meta['obs_dim']}, the task's observation "
+        where = os.path.join(path, PLANNER_JSON)
+        # every size read from the file is checked before the prior or any batch is allocated
+        g = guidance or config_from_dict(GuidanceConfig, meta.get("guidance"), where)
+        obs_dim, act_dim = meta_int(meta, "obs_dim", where), meta_int(meta, "act_dim", where)
+        seed = meta_int(meta, "seed", where, lo=0, hi=2**63 - 1)
+        replan = meta_int({"replan_every": meta.get("replan_every", 1)}, "replan_every", where, hi=1024)
+        low, high = (np.asarray(meta.get(k), dtype=np.float64) for k in ("action_low", "action_high"))
+        if low.shape != (act_dim,) or high.shape != (act_dim,) or not (np.isfinite(low).all() and np.isfinite(high).all()
+                                                                         and (low < high).all()):
+            raise ValueError(f"{where}: action bounds must be {act_dim} finite numbers each, low < high; the file is damaged")
+        if observation_space is not None and tuple(observation_space.shape) != (obs_dim,):
+            raise ValueError(f"{path}: planner is for observations of size {obs_dim}, the task's observation "
                              f"space has shape {tuple(observation_space.shape)}; load a planner trained for this task")
         if prior is None:
             prior = TrajectoryPrior.load(os.path.join(path, "prior"), device)
-            if prior.content_hash() != meta["prior_hash"]:
+            if prior.content_hash() != meta.get("prior_hash"):
                 raise ValueError(f"{path}: stored prior hash differs from planner.json; the directory was modified")
         elif isinstance(prior, str):
             prior = TrajectoryPrior.load(prior, device)
         prior = prior.to(device)
         energies = None
-        if meta["energies_hash"] is not None:
+        if meta.get("energies_hash") is not None:
             energies = EnergySet.load(os.path.join(path, "energies"), prior, device)
-        g = guidance or GuidanceConfig(**meta["guidance"])
-        space = spaces.Box(np.asarray(meta["action_low"], np.float32), np.asarray(meta["action_high"], np.float32))
-        return cls(prior, energies, g, space, meta["seed"], replan_every=int(meta.get("replan_every", 1)))
+        if (prior.obs_dim, prior.act_dim) != (obs_dim, act_dim) or replan > prior.horizon:
+            raise ValueError(f"{where}: sizes (obs {obs_dim}, act {act_dim}, replan_every {replan}) do not fit its prior "
+                             f"(obs {prior.obs_dim}, act {prior.act_dim}, horizon {prior.horizon})")
+        space = spaces.Box(low.astype(np.float32), high.astype(np.float32))
+        return cls(prior, energies, g, space, seed, replan_every=replan)

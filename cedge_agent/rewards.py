@@ -25,6 +25,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from cedge_agent.validation import check_fields
 from odrl_envs.atomic import atomic_write
 
 REWARD_FORMAT = "cedge-reward-model-v1"
@@ -45,6 +46,7 @@ class RewardConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
+        check_fields(self, {})  # every float finite
         bad = [k for k, ok in {
             "hidden_dim": self.hidden_dim > 0, "lr": self.lr > 0, "batch_size": self.batch_size > 0,
             "steps": self.steps > 0, "holdout_fraction": 0 <= self.holdout_fraction < 0.5,

@@ -38,6 +38,8 @@ from typing import Any
 
 import numpy as np
 
+from cedge_agent.validation import check_fields
+
 # --------------------------------------------------------------------------------------------------
 # Terminal rules
 # --------------------------------------------------------------------------------------------------
@@ -226,6 +228,7 @@ class SyntheticConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
+        check_fields(self, {})  # every float finite
         bad = [k for k, ok in {
             "budget_transitions": self.budget_transitions > 0, "batch_segments": self.batch_segments > 0,
             "keep_domain": 0 < self.keep_domain <= 1, "keep_return": 0 < self.keep_return <= 1,

@@ -59,7 +59,7 @@ def test_artifacts_round_trip_and_resume_is_a_no_op(trained):
     # a second call finds the final checkpoint and returns the same weights without training
     again = train_prior(trained["src"], trained["cfg"], str(d / "run"), progress=False)
     assert again.content_hash() == prior.content_hash()
-    with pytest.raises(ValueError, match="another config"):
+    with pytest.raises(ValueError, match="another prior config"):
         train_prior(trained["src"], dataclasses.replace(trained["cfg"], seed=9), str(d / "run"), progress=False)
 
 

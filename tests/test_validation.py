@@ -1,0 +1,160 @@
+"""Every setting checked before any work; crafted or damaged files refused before allocation; shared
+caches resumable by any run that needs them."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+
+import gymnasium
+import pytest
+import torch
+
+import train
+from cedge_agent import CEDGEPlanner
+from cedge_agent import diffusion as diffusion_module
+from cedge_agent.config import make_config
+from cedge_agent.diffusion import TrajectoryPrior, train_prior
+from cedge_agent.energies import train_energies
+from cedge_agent.pipeline import RunSpec, apply_overrides, resolve_config
+from test_cedge_helpers import one_thread, rollout_dataset
+
+_threads = pytest.fixture(scope="module", autouse=True)(one_thread)
+
+
+@pytest.mark.parametrize("override, field", [
+    ("cedge.prior.base_channels=4000", "base_channels"),
+    ("cedge.prior.steps=0", "steps"),
+    ("cedge.prior.batch_size=-3", "batch_size"),
+    ("cedge.prior.n_timesteps=-1", "n_timesteps"),
+    ("cedge.prior.dtype=float16", "dtype"),
+    ("cedge.energy.return_target=episode", "return_target"),
+    ("cedge.energy.steps=-10", "steps"),
+    ("cedge.guidance.n_candidates=100000000", "n_candidates"),
+    ("cedge.guidance.guidance_scale=nan", "guidance_scale"),
+    ("cedge.guidance.temperature=inf", "temperature"),
+    ("cedge.guidance.form=gradient", "form"),
+    ("eval.max_episode_steps=-5", "max_episode_steps"),
+    ("eval.episodes=0", "episodes"),
+    ("planner_replan_every=0", "planner_replan_every"),
+    ("planner_replan_every=9", "planner_replan_every"),  # longer than the H = 4 plan
+    ("iql.lr=inf", "lr"),
+    ("iql.max_steps=0", "max_steps"),
+    ("synthetic.keep_domain=nan", "keep_domain"),
+    ("reward.steps=0", "steps"),
+    ("data.source_transitions=0", "source_transitions"),
+])
+def test_bad_settings_are_refused_naming_the_field(override, field):
+    config = resolve_config(RunSpec(task="HalfCheetah-gravity-0.5", method="cedge-planner", preset="smoke"))
+    with pytest.raises(ValueError, match=rf"override '{override.split('=')[0]}'.*{field}"):
+        apply_overrides(config, [override])
+
+
+def test_a_robot_that_contradicts_the_task_is_refused():
+    with pytest.raises(ValueError, match="cedge.robot='Hopper' contradicts the task HalfCheetah-gravity-0.5"):
+        resolve_config(RunSpec(task="HalfCheetah-gravity-0.5", method="cedge-planner", preset="smoke"),
+                       ["cedge.robot=Hopper"])
+
+
+def test_print_config_and_cli_numbers_are_validated(capsys):
+    base = ["--task", "HalfCheetah-gravity-0.5", "--method", "cedge-planner", "--preset", "smoke", "--print-config"]
+    assert train.main(base) == 0
+    capsys.readouterr()
+    assert train.main([*base, "--set", "eval.max_episode_steps=-1"]) == 2
+    assert "max_episode_steps" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        train.main([*base, "--threads", "0"])
+    assert "--threads" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def saved_planner(tmp_path_factory):
+    d = tmp_path_factory.mktemp("validation")
+    src = rollout_dataset(n_episodes=3, ep_len=40, seed=0)
+    trg = rollout_dataset(n_episodes=2, ep_len=40, seed=10)
+    cfg = make_config("smoke", "HalfCheetah")
+    prior = train_prior(src, cfg, str(d / "run"), progress=False)
+    es = train_energies(src, trg, prior, cfg, str(d / "run"), progress=False)
+    env = gymnasium.make("HalfCheetah-source")
+    CEDGEPlanner(prior, es, cfg.guidance, env.action_space, seed=3).save(str(d / "planner"))
+    env.close()
+    return d, src, cfg
+
+
+def _edit_json(path, edit):
+    with open(path) as f:
+        meta = json.load(f)
+    edit(meta)
+    with open(path, "w") as f:
+        json.dump(meta, f)
+
+
+def test_crafted_sizes_in_prior_and_planner_files_are_refused(saved_planner, tmp_path):
+    import shutil
+
+    d, _, _ = saved_planner
+    bad = tmp_path / "planner"
+    shutil.copytree(d / "planner", bad)
+    _edit_json(bad / "planner.json", lambda m: m["guidance"].__setitem__("n_candidates", 100_000_000))
+    with pytest.raises(ValueError, match="planner.json.*n_candidates must be in"):
+        CEDGEPlanner.load(str(bad))
+    shutil.rmtree(bad)
+    shutil.copytree(d / "planner", bad)
+    _edit_json(bad / "prior" / "prior.json", lambda m: m["config"].__setitem__("base_channels", 4000))
+    with pytest.raises(ValueError, match="prior.json.*base_channels must be in"):
+        CEDGEPlanner.load(str(bad))
+    _edit_json(bad / "prior" / "prior.json", lambda m: (m["config"].__setitem__("base_channels", 8),
+                                                         m.__setitem__("obs_dim", 10**9)))
+    with pytest.raises(ValueError, match="prior.json.*obs_dim"):
+        TrajectoryPrior.load(str(bad / "prior"))
+
+
+def test_damaged_json_and_safetensors_give_one_line_naming_the_file(saved_planner, tmp_path):
+    import shutil
+
+    d, _, _ = saved_planner
+    bad = tmp_path / "planner"
+    shutil.copytree(d / "planner", bad)
+    (bad / "planner.json").write_text('{"kind": "cedge-planner", ')
+    with pytest.raises(ValueError, match=r"planner\.json: not valid JSON"):
+        CEDGEPlanner.load(str(bad))
+    tensors = bad / "prior" / "prior.safetensors"
+    tensors.write_bytes(tensors.read_bytes()[:100])
+    with pytest.raises(ValueError, match=r"prior\.safetensors: not a readable safetensors file"):
+        TrajectoryPrior.load(str(bad / "prior"))
+
+
+def test_a_killed_prior_resumes_under_any_guidance_and_equals_an_uninterrupted_one(saved_planner, tmp_path,
+                                                                                   monkeypatch):
+    d, src, cfg = saved_planner
+    uninterrupted = TrajectoryPrior.load(str(d / "run" / "prior"))
+    real_loss, calls = diffusion_module.prior_loss, {"n": 0}
+
+    def killed_after_the_first_checkpoint(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] > cfg.prior.ckpt_every:
+            raise KeyboardInterrupt  # the process dies here
+        return real_loss(*args, **kwargs)
+
+    monkeypatch.setattr(diffusion_module, "prior_loss", killed_after_the_first_checkpoint)
+    with pytest.raises(KeyboardInterrupt):
+        train_prior(src, cfg, str(tmp_path), progress=False)
+    assert os.path.exists(tmp_path / "prior_ckpt.pt") and not os.path.exists(tmp_path / "prior" / "prior.json")
+    monkeypatch.setattr(diffusion_module, "prior_loss", real_loss)
+    # the next run has other guidance and energy settings: they do not change the prior, so it resumes
+    other = dataclasses.replace(cfg, guidance=dataclasses.replace(cfg.guidance, n_candidates=4, guidance_scale=0.3),
+                                energy=dataclasses.replace(cfg.energy, steps=7))
+    resumed = train_prior(src, other, str(tmp_path), progress=False)
+    assert resumed.content_hash() == uninterrupted.content_hash()
+
+
+def test_non_finite_energy_loss_stops_before_anything_is_saved(saved_planner, tmp_path):
+    d, src, cfg = saved_planner
+    prior = TrajectoryPrior.load(str(d / "run" / "prior"))
+    trg = rollout_dataset(n_episodes=2, ep_len=40, seed=10)
+    trg["rewards"] = trg["rewards"] * 1e37  # finite, but its returns overflow float32
+    with pytest.raises(FloatingPointError, match="energy training"):
+        train_energies(src, trg, prior, cfg, str(tmp_path), progress=False)
+    assert not os.path.exists(tmp_path / "energies_ckpt.pt") and not os.path.exists(tmp_path / "energies")
+    assert torch.isfinite(prior.norm_mean).all()
