@@ -12,7 +12,7 @@ Results (returns and ODRL-normalized scores per seed and episode) go to JSON and
 from __future__ import annotations
 
 import argparse
-import json
+import contextlib
 import os
 import sys
 
@@ -20,36 +20,46 @@ import sys
 def _evaluate(args) -> int:
     import torch
 
-    from cedge_agent.pipeline import check_device, load_agent
+    from cedge_agent.pipeline import check_agent_fits, check_device, load_agent
+    from cedge_agent.runs import absolute_outputs, exclusive_run, read_record
+    from odrl_envs.tasks import resolve_task_id
 
     torch.set_num_threads(args.threads)
     from odrl_envs.evaluation import evaluate
 
     device = check_device(args.device)
+    run_dir = None
     if args.run:
-        run_file = os.path.join(args.run, "run.json")
-        if not os.path.exists(run_file):
-            raise FileNotFoundError(f"{args.run} is not a run directory (no run.json); train one with train.py")
-        with open(run_file, encoding="utf-8") as f:
-            record = json.load(f)
-        agent_stage = next((s for s in ("planner", "iql") if record["stages"].get(s, {}).get("status") == "done"), None)
+        record = read_record(args.run)
+        stages = record["stages"]
+        agent_stage = next((s for s in ("planner", "iql") if stages.get(s, {}).get("status") == "done"), None)
         if agent_stage is None:
             raise ValueError(f"{args.run}: no trained agent yet (stages done: "
-                             f"{[s for s, v in record['stages'].items() if v.get('status') == 'done']}); resume train.py")
-        model_path = record["stages"][agent_stage]["outputs"]["agent"]
-        task = args.task or record["spec"]["task"]
+                             f"{[s for s, v in stages.items() if v.get('status') == 'done']}); resume train.py")
+        model_path = absolute_outputs(os.path.abspath(args.run), stages[agent_stage]["outputs"])["agent"]
+        own_task = resolve_task_id(record["spec"]["task"])
+        task = resolve_task_id(args.task) if args.task else own_task
+        if task != own_task and not args.cross_task:
+            raise ValueError(f"{args.run} was trained for {own_task}, not {task}; pass --cross-task to evaluate it "
+                             "there anyway (its results then go to eval-TASK/, never over the run's own)")
         label = record.get("label")
-        out_dir = args.out or os.path.join(args.run, "eval")
+        # the run's own results stay its own: another task's go to a directory of their own
+        out_dir = args.out or os.path.join(args.run, "eval" if task == own_task else f"eval-{task}")
+        run_dir = args.run
     else:
         if not args.model or not args.task:
             raise ValueError("pass --run DIR, or --model PATH together with --task ID")
-        model_path, task, label = args.model, args.task, os.path.basename(os.path.normpath(args.model))
+        model_path, task, label = args.model, resolve_task_id(args.task), os.path.basename(os.path.normpath(args.model))
         out_dir = args.out or os.path.join(os.path.dirname(os.path.abspath(args.model)), "eval")
+    if os.path.exists(out_dir) and not os.path.isdir(out_dir):
+        raise ValueError(f"--out {out_dir} is a file; results go to a directory (results.json, results.csv)")
     agent = load_agent(model_path, device=device)
-    result = evaluate(agent, task, episodes=args.episodes, seeds=args.seeds, n_envs=args.n_envs,
-                      deterministic=not args.stochastic)
-    result.extra = {"label": label, "agent": model_path}
-    json_path, csv_path = result.save(out_dir)
+    check_agent_fits(agent, task, cross_task=args.cross_task)
+    with exclusive_run(run_dir, "evaluate.py") if run_dir else contextlib.nullcontext():
+        result = evaluate(agent, task, episodes=args.episodes, seeds=args.seeds, n_envs=args.n_envs,
+                          deterministic=not args.stochastic)
+        result.extra = {"label": label, "agent": model_path}
+        json_path, csv_path = result.save(out_dir)
     for seed, scores in zip(result.seeds, result.normalized_scores):
         print(f"seed {seed}: normalized score {sum(scores) / len(scores):.1f} over {len(scores)} episodes")
     print(f"{result.task}: {result.mean_score:.1f} ± {result.std_score:.1f} (std over seeds); wrote {json_path} and {csv_path}")
@@ -84,6 +94,8 @@ def main(argv=None) -> int:
         p.add_argument("--episodes", type=cli_int(1, 100_000), default=10, help="episodes per seed")
         p.add_argument("--seeds", type=cli_int(0, 2**31 - 1), nargs="+", default=[0, 1, 2])
         p.add_argument("--n-envs", type=cli_int(1, 256), default=5, help="vectorized envs")
+        p.add_argument("--cross-task", action="store_true",
+                       help="evaluate an agent on a task other than the one it was trained for")
         p.add_argument("--stochastic", action="store_true", help="sample actions instead of deterministic ones")
         p.add_argument("--device", default="cpu")
         p.add_argument("--threads", type=cli_int(1, 512), default=1, help="torch CPU threads")
@@ -92,7 +104,7 @@ def main(argv=None) -> int:
         handler = _evaluate
     try:
         return handler(args)
-    except (ValueError, KeyError, FileNotFoundError) as exc:
+    except (ValueError, KeyError, OSError, FloatingPointError) as exc:  # OSError: busy run, unwritable, disk full
         msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
         print(f"evaluate.py: error: {msg}", file=sys.stderr)
         return 2

@@ -61,7 +61,7 @@ def run_one(args, method: str) -> dict:
     pipeline = Pipeline(spec, config, run_dir, args.prior_cache, device=args.device)
     print(f"== {spec.label} on {spec.task} (preset {spec.preset}, seed {spec.seed}) -> {pipeline.run.dir}")
     record = pipeline.execute(evaluate=not args.no_eval)
-    return record
+    return {**record, "run_dir": pipeline.run.dir}
 
 
 def main(argv=None) -> int:
@@ -84,7 +84,7 @@ def main(argv=None) -> int:
     try:
         for method in methods:
             records.append(run_one(args, method))
-    except (ValueError, KeyError, FileNotFoundError) as exc:
+    except (ValueError, KeyError, OSError, FloatingPointError) as exc:  # OSError: busy run, unwritable, disk full
         msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
         print(f"train.py: error: {msg}", file=sys.stderr)
         return 2
@@ -95,6 +95,10 @@ def main(argv=None) -> int:
     for rec in records:
         stages = rec["stages"]
         ev = stages.get("evaluate", {}).get("outputs")
+        if ev:
+            from cedge_agent.runs import absolute_outputs
+
+            ev = absolute_outputs(rec["run_dir"], ev)
         score = f"normalized score {ev['mean_score']:.1f} (return {ev['mean_return']:.1f})" if ev else "not evaluated"
         walls = ", ".join(f"{k} {'reused' if v.get('reused') else format(v.get('wall_time_s', 0), '.0f') + ' s'}"
                           for k, v in stages.items())

@@ -721,7 +721,7 @@ def train_iql(
 
     learner.save(run_dir / "iql_final.pt", extra={"data_sha256": fingerprint, "task": task or ""})
     if export:
-        export_sb3(learner, run_dir / "policy.zip")
+        export_sb3(learner, run_dir / "policy.zip", task=task)
     return learner
 
 
@@ -753,7 +753,7 @@ def _append_log(path: Path, row: Mapping[str, Any]) -> None:
 # --------------------------------------------------------------------------------------------------
 # Export to a Stable-Baselines3 SAC zip
 # --------------------------------------------------------------------------------------------------
-def export_sb3(learner: IQL, path: str | os.PathLike) -> Path:
+def export_sb3(learner: IQL, path: str | os.PathLike, task: str | None = None) -> Path:
     """Write `learner` as an SB3 SAC model zip that `stable_baselines3.SAC.load(path)` opens alone.
 
     The SAC is built by SB3's own class (MlpPolicy, net_arch [hidden, hidden], ReLU) on
@@ -764,7 +764,8 @@ def export_sb3(learner: IQL, path: str | os.PathLike) -> Path:
     `learner.predict(obs, deterministic=True)`. The twin Q (and its target) go into SB3's critic
     (their action input is the [-1, 1]-scaled action, as SB3's replay buffer stores it), so the
     zip can also be fine-tuned online with SAC. The pickled content references only gymnasium,
-    numpy, torch and stable_baselines3.
+    numpy, torch and stable_baselines3. ``task`` is recorded as the plain field ``odrl_task`` (SB3
+    keeps it as an attribute), so an evaluation can check the policy meets the world it was trained for.
     """
     import gymnasium
     from stable_baselines3 import SAC
@@ -785,6 +786,7 @@ def export_sb3(learner: IQL, path: str | os.PathLike) -> Path:
         device="cpu",
         verbose=0,
     )
+    model.odrl_task = task or ""
     mean = torch.as_tensor(learner.obs_mean, dtype=torch.float64)
     std = torch.as_tensor(learner.obs_std, dtype=torch.float64)
 

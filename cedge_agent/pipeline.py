@@ -539,11 +539,14 @@ class Pipeline:
 
     def execute(self, evaluate: bool = True) -> dict:
         """Run every stage that is not yet done; returns the run record."""
+        from cedge_agent.runs import exclusive_run
+
         seed_everything(self.spec.seed)
-        for name in self.stages():
-            if name == "evaluate" and not evaluate:
-                continue
-            self.run.stage(name, getattr(self, f"stage_{name}"))
+        with exclusive_run(self.run.dir, f"train.py {self.spec.label} on {self.spec.task}"):
+            for name in self.stages():
+                if name == "evaluate" and not evaluate:
+                    continue
+                self.run.stage(name, getattr(self, f"stage_{name}"))
         return self.run.record
 
 
@@ -558,6 +561,36 @@ def _exclusive(lock_path: str):
             yield
         finally:
             fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def agent_task(agent) -> str | None:
+    """The target world an agent was trained for, where it records one (CEDGE planners with energies,
+    policies exported by this project); None for a foreign SB3 zip or an unguided planner."""
+    energies = getattr(agent, "energies", None)
+    task = getattr(energies, "task", None) if energies is not None else getattr(agent, "odrl_task", None)
+    return task or None
+
+
+def check_agent_fits(agent, task: str, cross_task: bool = False) -> None:
+    """Refuse to evaluate an agent in a world it was not trained for: its observation and action
+    sizes must fit the task's (HalfCheetah and Walker2d both have 17 / 6, so sizes are not enough:
+    the recorded task must match too, unless ``cross_task``)."""
+    from odrl_envs import make
+    from odrl_envs.tasks import resolve_task_id
+
+    task = resolve_task_id(task)
+    env = make(task)
+    obs_shape, act_shape = env.observation_space.shape, env.action_space.shape
+    env.close()
+    a_obs = getattr(getattr(agent, "observation_space", None), "shape", None)
+    a_act = getattr(getattr(agent, "action_space", None), "shape", None)
+    if (a_obs is not None and tuple(a_obs) != tuple(obs_shape)) or (a_act is not None and tuple(a_act) != tuple(act_shape)):
+        raise ValueError(f"the agent acts on observations {a_obs} / actions {a_act}, {task} has {obs_shape} / "
+                         f"{act_shape}; evaluate it on a task of its robot")
+    trained = agent_task(agent)
+    if trained is not None and resolve_task_id(trained) != task and not cross_task:
+        raise ValueError(f"the agent was trained for {trained}, not {task}; pass --cross-task to evaluate it there "
+                         "anyway (results go to their own directory)")
 
 
 def load_agent(path: str, device: str = "cpu"):

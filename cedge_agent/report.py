@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 from collections import defaultdict
 
 import numpy as np
@@ -25,15 +26,24 @@ def find_results(runs_dir: str) -> list[dict]:
         raise FileNotFoundError(f"runs directory {runs_dir!r} does not exist")
     found = []
     for root, _dirs, files in os.walk(runs_dir):
-        if "results.json" not in files or os.path.basename(root) != "eval":
+        name = os.path.basename(root)
+        # eval/: the run's own task; eval-TASK/: a cross-task evaluation, filed under its own task
+        if "results.json" not in files or not (name == "eval" or name.startswith("eval-")):
             continue
         run_dir = os.path.dirname(root)
-        with open(os.path.join(root, "results.json"), encoding="utf-8") as f:
-            results = json.load(f)
-        record = {}
-        if os.path.exists(os.path.join(run_dir, "run.json")):
-            with open(os.path.join(run_dir, "run.json"), encoding="utf-8") as f:
-                record = json.load(f)
+        results_path = os.path.join(root, "results.json")
+        try:
+            with open(results_path, encoding="utf-8") as f:
+                results = json.load(f)
+            for key in ("task", "seed_mean_scores", "seed_mean_returns"):
+                results[key]  # noqa: B018  (a missing key is a damaged file)
+            record = {}
+            if os.path.exists(os.path.join(run_dir, "run.json")):
+                with open(os.path.join(run_dir, "run.json"), encoding="utf-8") as f:
+                    record = json.load(f)
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            print(f"report: skipping {results_path}: not a readable results file ({exc!r})", file=sys.stderr)
+            continue
         found.append(
             {
                 "run_dir": run_dir,

@@ -13,6 +13,7 @@ so nothing of an earlier run is overwritten by accident.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -23,6 +24,77 @@ from typing import Any
 from odrl_envs.atomic import atomic_write_json  # keys keep insertion order: stages in the order they ran
 
 RUN_FILE = "run.json"
+LOCK_FILE = ".lock"
+# output entries that are paths: stored relative to the run directory when inside it, so a moved or
+# copied run reads its own artifacts (shared caches outside it stay absolute)
+PATH_KEYS = ("agent", "dir", "results", "csv", "path")
+
+
+class RunBusyError(OSError):
+    """Another process is working in this run directory."""
+
+
+def relative_outputs(run_dir: str, outputs: dict) -> dict:
+    out = dict(outputs)
+    for k in PATH_KEYS:
+        v = out.get(k)
+        if isinstance(v, str) and os.path.isabs(v):
+            rel = os.path.relpath(v, run_dir)
+            if not rel.startswith(os.pardir):
+                out[k] = rel
+    return out
+
+
+def absolute_outputs(run_dir: str, outputs: dict) -> dict:
+    out = dict(outputs)
+    for k in PATH_KEYS:
+        v = out.get(k)
+        if isinstance(v, str) and not os.path.isabs(v):
+            out[k] = os.path.normpath(os.path.join(run_dir, v))
+    return out
+
+
+def read_record(run_dir: str) -> dict:
+    """A run directory's run.json, with one-line errors for what is not a run directory."""
+    path = os.path.join(run_dir, RUN_FILE)
+    if os.path.isfile(run_dir):
+        raise ValueError(f"{run_dir} is a file, not a run directory")
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{run_dir} is not a run directory (no {RUN_FILE}); train one with train.py")
+    try:
+        with open(path, encoding="utf-8") as f:
+            record = json.load(f)
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc}); the run record is damaged") from None
+    if not (isinstance(record, dict) and isinstance(record.get("spec"), dict) and isinstance(record.get("stages"), dict)):
+        raise ValueError(f"{path}: not a run record (needs 'spec' and 'stages'); the file is damaged")
+    return record
+
+
+@contextlib.contextmanager
+def exclusive_run(run_dir: str, what: str = "train.py"):
+    """Hold the run directory for one process: a second one is refused at once, with who holds it."""
+    import fcntl
+
+    path = os.path.join(run_dir, LOCK_FILE)
+    with open(path, "a+", encoding="utf-8") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.seek(0)
+            holder = f.read().strip() or "another process"
+            raise RunBusyError(f"run directory {run_dir} is in use by {holder}; wait for it to finish, or choose "
+                               "another --run-dir") from None
+        f.seek(0)
+        f.truncate()
+        f.write(f"{what} (pid {os.getpid()})")
+        f.flush()
+        try:
+            yield
+        finally:
+            f.seek(0)
+            f.truncate()
+            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 def sha256_json(obj: Any) -> str:
@@ -40,9 +112,10 @@ class Run:
         self.dir = os.path.abspath(run_dir)
         self.path = os.path.join(self.dir, RUN_FILE)
         config_sha = sha256_json(config)
+        if os.path.exists(self.dir) and not os.path.isdir(self.dir):
+            raise ValueError(f"run directory {self.dir} is a file; choose another --run-dir")
         if os.path.exists(self.path):
-            with open(self.path, encoding="utf-8") as f:
-                record = json.load(f)
+            record = read_record(self.dir)
             if record.get("spec") != spec or record.get("config_sha256") != config_sha:
                 diff = {
                     k: (record.get("spec", {}).get(k), spec.get(k))
@@ -56,7 +129,14 @@ class Run:
                 )
             self.record = record
         else:
-            os.makedirs(self.dir, exist_ok=True)
+            try:
+                os.makedirs(self.dir, exist_ok=True)
+                probe = os.path.join(self.dir, f".writable-{os.getpid()}")
+                open(probe, "w").close()
+                os.remove(probe)
+            except OSError as exc:
+                raise ValueError(f"run directory {self.dir} cannot be written ({exc.strerror}); choose another "
+                                 "--run-dir") from None
             self.record = {
                 "spec": spec,
                 "label": label,
@@ -75,7 +155,7 @@ class Run:
         return self.record["stages"].get(stage, {}).get("status") == "done"
 
     def outputs(self, stage: str) -> dict:
-        return self.record["stages"][stage]["outputs"]
+        return absolute_outputs(self.dir, self.record["stages"][stage]["outputs"])
 
     def stage(self, name: str, fn: Callable[[], tuple[dict, bool]]) -> dict:
         """Run `fn` unless `name` is done; `fn` returns (outputs, reused). Returns the outputs."""
@@ -92,7 +172,7 @@ class Run:
             "status": "done",
             "wall_time_s": wall,
             "reused": bool(reused),
-            "outputs": outputs,
+            "outputs": relative_outputs(self.dir, outputs),
         }
         self.save()
         print(f"[{name}] {'reused' if reused else 'done'} in {wall:.1f} s")

@@ -106,8 +106,21 @@ def make_vec_env(task: str, n_envs: int, seed: int, env_kwargs: dict | None = No
     task_id = resolve_task_id(task)
     kwargs = env_kwargs or {}
     vec = DummyVecEnv([lambda: Monitor(gymnasium.make(task_id, **kwargs)) for _ in range(n_envs)])
-    vec.seed(seed)
+    vec.seed(env_seed_base(seed, n_envs))
     return vec
+
+
+SEED_STRIDE = 1000  # evaluation seed s seeds its envs s*1000, s*1000+1, ...: no two seeds share an env seed
+
+
+def env_seed_base(seed: int, n_envs: int) -> int:
+    """The first env seed of evaluation seed ``seed``. Seeds s and s+1 used to seed envs s+i and s+1+i,
+    so their episodes overlapped; with a stride above any env count they never do (seed 0 is unchanged)."""
+    if not 1 <= n_envs < SEED_STRIDE:
+        raise ValueError(f"n_envs must be in [1, {SEED_STRIDE - 1}], got {n_envs}")
+    if seed < 0:
+        raise ValueError(f"evaluation seeds must be >= 0, got {seed}")
+    return int(seed) * SEED_STRIDE
 
 
 def evaluate(

@@ -7,7 +7,7 @@ import pytest
 
 import odrl_envs  # noqa: F401
 from cedge_agent.report import aggregate, build_report, find_results, markdown_table
-from odrl_envs.evaluation import EvaluationResult, evaluate
+from odrl_envs.evaluation import EvaluationResult, env_seed_base, evaluate
 from odrl_envs.scores import normalized_score
 
 
@@ -38,11 +38,20 @@ def _manual_return(task, action, seed):
 def test_evaluate_matches_a_manual_rollout_and_scores_it():
     action = np.full(6, 0.3, np.float32)
     result = evaluate(ConstantAgent(action), "HalfCheetah-source", episodes=1, seeds=[3], n_envs=1)
-    expected = _manual_return("HalfCheetah-source", action, seed=3)
+    expected = _manual_return("HalfCheetah-source", action, seed=env_seed_base(3, 1))
     # SB3's Monitor reports episode returns rounded to 6 decimals.
     assert result.returns[0][0] == pytest.approx(expected, abs=1e-6)
     assert result.lengths == [[1000]]
     assert result.normalized_scores[0][0] == pytest.approx(normalized_score("HalfCheetah-source", expected))
+
+
+def test_evaluation_seeds_give_independent_episodes():
+    # deterministic agent: a return is a function of the episode's initial state alone, so repeated
+    # env seeds show up as repeated returns (seeds 0 1 2 used to share env seeds 1..4)
+    result = evaluate(ConstantAgent(np.full(6, 0.3, np.float32)), "HalfCheetah-source", episodes=10, seeds=[0, 1, 2],
+                      n_envs=5, env_kwargs={"max_episode_steps": 5}, progress=False)
+    returns = [r for seed in result.returns for r in seed]
+    assert len(returns) == 30 and len(set(returns)) == 30
 
 
 def test_evaluate_rejects_bad_counts():

@@ -179,3 +179,57 @@ def test_diffuser_guides_by_a_return_to_go_value_in_diffusers_form():
         assert config.cedge.energy.return_target == "rtg"
     cedge = resolve_config(RunSpec(task="HalfCheetah-gravity-0.5", method="cedge-planner", preset="cpu")).cedge.guidance
     assert cedge.use_domain and cedge.use_return and cedge.use_policy
+
+
+def test_a_busy_run_directory_refuses_a_second_writer(workspace, capsys):
+    from cedge_agent.runs import exclusive_run
+
+    run_dir, record = _train(workspace, "iql", run_name="iql-busy")
+    before = (run_dir / "run.json").read_bytes()
+    with exclusive_run(str(run_dir), "a test holding it"):
+        argv = ["--task", TASK, "--method", "iql", "--preset", "smoke", "--run-dir", str(run_dir),
+                "--prior-cache", str(workspace / "runs" / "priors")]
+        assert train_cli.main(argv) == 2
+        assert "in use by a test holding it" in capsys.readouterr().err
+        assert evaluate_cli.main(["--run", str(run_dir), "--episodes", "1", "--seeds", "0", "--n-envs", "1"]) == 2
+        assert "in use by" in capsys.readouterr().err
+    assert (run_dir / "run.json").read_bytes() == before
+    assert train_cli.main(argv) == 0  # free again
+
+
+def test_cross_task_evaluation_never_overwrites_the_runs_own_results(workspace, capsys):
+    run_dir = workspace / "runs" / TASK / "iql"
+    if not (run_dir / "run.json").exists():
+        _train(workspace, "iql")
+    own = (run_dir / "eval" / "results.json").read_bytes()
+    other = "HalfCheetah-friction-0.5"
+    assert evaluate_cli.main(["--run", str(run_dir), "--task", other, "--episodes", "1", "--seeds", "0"]) == 2
+    assert "--cross-task" in capsys.readouterr().err
+    # a Walker2d world has HalfCheetah's 17 / 6 sizes: the recorded task refuses it all the same
+    zip_path = run_dir / "iql" / "policy.zip"
+    assert evaluate_cli.main(["--model", str(zip_path), "--task", "Walker2d-gravity-0.5", "--episodes", "1",
+                              "--seeds", "0"]) == 2
+    assert "trained for HalfCheetah-gravity-0.5" in capsys.readouterr().err
+    assert evaluate_cli.main(["--run", str(run_dir), "--task", other, "--cross-task", "--episodes", "1",
+                              "--seeds", "0", "--n-envs", "1"]) == 0
+    assert (run_dir / "eval" / "results.json").read_bytes() == own
+    with open(run_dir / f"eval-{other}" / "results.json") as f:
+        assert json.load(f)["task"] == other
+    from cedge_agent.report import find_results
+
+    tasks = {r["task"] for r in find_results(str(run_dir))}
+    assert tasks == {TASK, other}  # each result filed under the task it was measured on
+
+
+def test_a_moved_run_reads_its_own_artifacts(workspace, tmp_path):
+    import shutil
+
+    src = workspace / "runs" / TASK / "iql-moved"
+    _train(workspace, "iql", run_name="iql-moved")
+    dst = tmp_path / "elsewhere"
+    shutil.move(str(src), str(dst))
+    with open(dst / "run.json") as f:
+        outputs = json.load(f)["stages"]["iql"]["outputs"]
+    assert outputs["agent"] == os.path.join("iql", "policy.zip")  # relative to the run
+    assert evaluate_cli.main(["--run", str(dst), "--episodes", "1", "--seeds", "0", "--n-envs", "1"]) == 0
+    assert (dst / "eval" / "results.json").exists()
