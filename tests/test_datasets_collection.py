@@ -74,7 +74,7 @@ def test_source_collection_end_to_end(source_2000, policy_dir, tmp_path):
     from odrl_envs.datasets import write_dataset
 
     write_dataset(path, ds, ds.metadata)
-    assert read_dataset(path, task="HalfCheetah-gravity-0.5").n_transitions == 2_000
+    assert read_dataset(path, task="HalfCheetah-source").n_transitions == 2_000
 
 
 def test_collection_is_deterministic_under_a_seed(source_2000, policy_dir):
@@ -195,7 +195,7 @@ def test_store_builds_once_then_reads_and_never_overwrites_a_corrupt_file(policy
     np.testing.assert_array_equal(again["actions"], ds["actions"])
     # A user-supplied path is read, validated against the task, and nothing is built.
     assert load("HalfCheetah-gravity-0.5", "source", path=path).n_transitions == 1_500
-    with pytest.raises(DatasetError, match="expects 11"):
+    with pytest.raises(DatasetError, match="holds data of HalfCheetah-source .source., not of Hopper-source"):
         load("Hopper-gravity-0.5", "source", path=path)
     # Truncate the stored file: reported, left as it is, not rebuilt.
     blob = open(path, "rb").read()

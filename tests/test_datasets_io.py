@@ -106,11 +106,27 @@ def test_each_validation_error_names_file_key_and_expectation(tmp_path, mutate, 
         assert word in str(info.value)
 
 
-def test_read_with_explicit_task_checks_widths(tmp_path):
+def test_read_with_explicit_task_checks_the_files_task(tmp_path):
     path = str(tmp_path / "d.hdf5")
     write_dataset(path, make_arrays(), {"task": TASK, "kind": "source"})
-    with pytest.raises(DatasetError, match="task 'Hopper-gravity-0.5' expects 11"):
+    with pytest.raises(DatasetError, match="holds data of HalfCheetah-source .source., not of Hopper-gravity-0.5"):
         read_dataset(path, task="Hopper-gravity-0.5")
+    # same robot and sizes, another world: refused all the same
+    with pytest.raises(DatasetError, match="not of HalfCheetah-gravity-0.5"):
+        read_dataset(path, task="HalfCheetah-gravity-0.5")
+    assert read_dataset(path, task=TASK).metadata["task"] == TASK
+
+
+def test_a_file_without_its_content_hash_is_refused(tmp_path):
+    import h5py
+
+    path = str(tmp_path / "d.hdf5")
+    write_dataset(path, make_arrays(), {"task": TASK, "kind": "source"})
+    with h5py.File(path, "a") as f:  # rewards edited and the hash removed
+        f["rewards"][0] = 1e3
+        del f.attrs["content_sha256"]
+    with pytest.raises(DatasetError, match="no content_sha256"):
+        read_dataset(path)
 
 
 def test_metadata_needs_task_and_a_known_kind(tmp_path):

@@ -145,3 +145,29 @@ def test_read_any_with_a_task_keeps_a_d4rl_file_a_source_file(tmp_path):
     write_h5(other, observations=obs, next_observations=nxt, actions=act, rewards=rew, terminals=term, timeouts=tout)
     ds = read_any(str(other), task="HalfCheetah-gravity-0.5")
     assert ds.metadata["kind"] == "target" and ds.metadata["origin"] == "external"
+
+
+def test_a_file_named_for_another_robot_or_world_is_refused(tmp_path):
+    obs, nxt, act, rew, term, tout = chain_episodes([5, 7], 17, 6, [False, False])
+    d4rl = tmp_path / "halfcheetah-medium-v2.hdf5"
+    write_h5(d4rl, observations=obs, next_observations=nxt, actions=act, rewards=rew, terminals=term, timeouts=tout)
+    # Walker2d has HalfCheetah's 17 / 6 sizes: only the name tells them apart
+    with pytest.raises(DatasetError, match="a D4RL file of HalfCheetah .by its name., not of Walker2d-source"):
+        read_d4rl(str(d4rl), task="Walker2d-source")
+    odrl = tmp_path / odrl_filename("HalfCheetah-gravity-0.5", "medium")
+    write_h5(odrl, observations=obs, actions=act, rewards=rew, terminals=term)
+    with pytest.raises(DatasetError, match="an ODRL file of HalfCheetah-gravity-0.5 .by its name., not of "
+                                           "HalfCheetah-gravity-2.0"):
+        read_odrl(str(odrl), task="HalfCheetah-gravity-2.0")
+    assert read_odrl(str(odrl), task="HalfCheetah-gravity-0.5").metadata["task"] == "HalfCheetah-gravity-0.5"
+
+
+def test_a_file_with_no_episode_end_flags_is_flagged_and_split(tmp_path):
+    obs, nxt, act, rew, term, tout = chain_episodes([2500], 17, 6, [False])
+    tout[:] = False  # stored flags, none set: not one 2,500-step episode, the flags were never written
+    path = tmp_path / "halfcheetah-medium-v2.hdf5"
+    write_h5(path, observations=obs, next_observations=nxt, actions=act, rewards=rew, terminals=term, timeouts=tout)
+    with pytest.warns(UserWarning, match="no terminal and no timeout flag set"):
+        ds = read_d4rl(str(path))
+    assert "flags_missing" in ds.metadata
+    assert [len(e["rewards"]) for e in iter_episodes(ds)] == [1000, 1000, 500]

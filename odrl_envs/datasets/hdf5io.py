@@ -329,8 +329,14 @@ def read_dataset(path: str, task: str | None = None, verify: bool = True) -> Dat
             f"{path}: cannot be read as hdf5 ({exc}); the file is truncated or corrupt. Delete it "
             "(or fetch it again) and rebuild; it was not used"
         ) from None
+    if task is not None and meta.get("task") not in (None, task):
+        raise DatasetError(f"{path}: the file holds data of {meta.get('task')} ({meta.get('kind', '?')}), not of {task}; "
+                           "pass a file made for this task")
     arrays = validate_arrays(raw, task=task or meta.get("task"), source=str(path))
-    if verify and "content_sha256" in meta:
+    if verify and "content_sha256" not in meta:
+        raise DatasetError(f"{path}: no content_sha256 attribute, so nothing shows the arrays are the ones written; "
+                           "refused. Rebuild the file, or re-save trusted arrays with write_dataset")
+    if verify:
         stored = {k: np.asarray(raw[k]) for k in ARRAY_KEYS}
         if content_sha256(stored) != meta["content_sha256"]:
             raise DatasetError(

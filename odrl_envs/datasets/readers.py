@@ -188,7 +188,16 @@ def read_d4rl_layout(path: str, task: str | None = None, kind: str = "source", o
 
     if next_obs is not None and next_obs.shape != obs.shape:
         raise DatasetError(f"{path}: key 'next_observations' has shape {next_obs.shape}; expected {obs.shape}")
-    if "timeouts" in raw:
+    if "timeouts" in raw and n > MAX_EPISODE_STEPS and not (_flag(raw, "timeouts", n, path).any() or terminals.any()):
+        # no episode ends at all in more than one episode's steps: the flags were not recorded
+        import warnings
+
+        warnings.warn(f"{path}: {n} transitions with no terminal and no timeout flag set; episode ends are inferred "
+                      f"every {MAX_EPISODE_STEPS} steps as for a file without timeouts", stacklevel=2)
+        notes["flags_missing"] = "no terminal or timeout set in the file; episode ends inferred"
+        timeouts = _infer_timeouts(terminals, obs, next_obs)
+        notes["timeouts_origin"] = f"inferred (every {MAX_EPISODE_STEPS} steps unless terminal)"
+    elif "timeouts" in raw:
         timeouts = _flag(raw, "timeouts", n, path)
         if not (terminals[-1] or timeouts[-1]):
             timeouts[-1] = True  # the file ends mid-episode: the budget cut is a timeout
@@ -238,9 +247,18 @@ def read_d4rl_layout(path: str, task: str | None = None, kind: str = "source", o
 
 
 def read_d4rl(path: str, task: str | None = None) -> Dataset:
-    """A D4RL MuJoCo file (e.g. ``hopper-medium-v2.hdf5``); task defaults to the robot's source world."""
+    """A D4RL MuJoCo file (e.g. ``hopper-medium-v2.hdf5``); task defaults to the robot's source world.
+    A given task must be of the robot the file name says."""
+    try:
+        named = d4rl_task(path)
+    except ValueError:
+        if task is None:
+            raise
+        named = task  # not named like a D4RL file: the caller's task is all there is to go by
     if task is None:
-        task = d4rl_task(path)
+        task = named
+    elif task.split("-")[0] != named.split("-")[0]:
+        raise DatasetError(f"{path}: a D4RL file of {named.split('-')[0]} (by its name), not of {task}'s robot")
     return read_d4rl_layout(path, task=task, kind="source", origin="d4rl")
 
 
@@ -251,9 +269,12 @@ def read_odrl(path: str, task: str | None = None) -> Dataset:
         task, quality = parse_odrl_filename(path)
     else:
         try:
-            quality = parse_odrl_filename(path)[1]
+            named, quality = parse_odrl_filename(path)
         except ValueError:
             pass
+        else:
+            if named != task:
+                raise DatasetError(f"{path}: an ODRL file of {named} (by its name), not of {task}")
     ds = read_d4rl_layout(path, task=task, kind="target", origin="odrl")
     ds.metadata["quality"] = quality
     return ds
