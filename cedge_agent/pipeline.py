@@ -350,7 +350,10 @@ class Pipeline:
         check_task_config(config, self.spec.task)
         self.config = config
         self.device = check_device(device)
-        self.prior_cache = os.path.abspath(prior_cache)
+        from odrl_envs.atomic import check_writable_dir
+
+        self.prior_cache = check_writable_dir(prior_cache, "the prior cache",
+                                              "pass --prior-cache a writable directory (it holds locks and checkpoints)")
         self.progress = progress
         self.robot = self.spec.task.split("-")[0]
         spec_record = {**dataclasses.asdict(self.spec)}

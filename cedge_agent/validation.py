@@ -14,6 +14,8 @@ import math
 from collections.abc import Callable
 from typing import Any
 
+from odrl_envs.argtypes import cli_int  # noqa: F401  (re-exported for train.py / evaluate.py)
+
 Rule = Callable[[Any], "str | None"]  # the problem with a value, or None
 
 
@@ -97,17 +99,3 @@ def check_fields(obj: Any, rules: dict[str, Rule]) -> None:
     if problems:
         raise ValueError(f"{name}: " + "; ".join(problems))
 
-
-def cli_int(lo: int, hi: int) -> Callable[[str], int]:
-    """An argparse ``type=`` for an integer option in [lo, hi] (argparse names the option)."""
-    import argparse
-
-    def parse(text: str) -> int:
-        try:
-            v = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-        if not lo <= v <= hi:
-            raise argparse.ArgumentTypeError(f"must be in [{lo}, {hi}], got {v}")
-        return v
-    return parse

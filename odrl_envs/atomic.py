@@ -36,3 +36,20 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> str:
 
 def atomic_write_json(path: str | os.PathLike, obj: Any, **dumps_kwargs: Any) -> str:
     return atomic_write_text(path, json.dumps(obj, **{"indent": 1, **dumps_kwargs}))
+
+
+def check_writable_dir(path: str | os.PathLike, what: str, fix: str) -> str:
+    """Create ``path`` if needed and prove a file can be written there, before minutes of work
+    would be lost on the first write. Raises PermissionError/OSError with one line naming it."""
+    path = os.path.abspath(os.fspath(path))
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise NotADirectoryError(f"{what} {path} is a file, not a directory; {fix}")
+    try:
+        os.makedirs(path, exist_ok=True)
+        probe = os.path.join(path, f".write-check-{os.getpid()}")
+        with open(probe, "w") as f:
+            f.write("ok")
+        os.remove(probe)
+    except OSError as exc:
+        raise type(exc)(f"{what} {path} cannot be written ({exc.strerror or exc}); {fix}") from None
+    return path

@@ -15,6 +15,12 @@ import argparse
 import os
 import sys
 
+from odrl_envs.argtypes import cli_int
+
+_COUNT = cli_int(1, 100_000_000)
+_SEED = cli_int(0, 2**31 - 1)
+_THREADS = cli_int(1, 512)
+
 
 def _behaviour(args) -> int:
     import torch
@@ -47,8 +53,16 @@ def _report(path: str, meta: dict) -> None:
 
 
 def _check_out(path: str, overwrite: bool) -> None:
+    """Refuse before collecting for minutes: an existing file (unless --overwrite), a directory, or
+    a place that cannot be written."""
+    from odrl_envs.atomic import check_writable_dir
+
+    if os.path.isdir(path):
+        raise ValueError(f"--out {path} is a directory; name the .hdf5 file to write")
     if os.path.exists(path) and not overwrite:
-        raise SystemExit(f"{path} exists; pass --overwrite to replace it, or --out for another file")
+        raise ValueError(f"{path} exists; pass --overwrite to replace it, or --out for another file")
+    check_writable_dir(os.path.dirname(os.path.abspath(path)), "the output directory",
+                       "pass --out somewhere writable or set ODRL_DATA_DIR")
 
 
 def _source(args) -> int:
@@ -77,6 +91,12 @@ def _target(args) -> int:
     from odrl_envs.datasets.store import dataset_path
 
     torch.set_num_threads(args.threads)
+    from odrl_envs.tasks import resolve_task_id
+
+    args.task = resolve_task_id(args.task)
+    if args.task.endswith("-source"):
+        raise ValueError(f"--task {args.task} is a source world; target data need a target task such as "
+                         "HalfCheetah-gravity-0.5 (source data: `collect source --robot ROBOT`)")
     path = args.out or dataset_path(args.task, "target", args.transitions, args.seed, args.finetune_steps)
     _check_out(path, args.overwrite)
     ds = collect_target(
@@ -101,45 +121,45 @@ def build_parser() -> argparse.ArgumentParser:
 
     b = sub.add_parser("behaviour", help="train a medium SAC behaviour policy in a source world (resumable)")
     b.add_argument("--robot", required=True, choices=["HalfCheetah", "Hopper", "Walker2d", "Ant"])
-    b.add_argument("--seed", type=int, default=0)
-    b.add_argument("--max-timesteps", type=int, default=1_000_000)
+    b.add_argument("--seed", type=_SEED, default=0)
+    b.add_argument("--max-timesteps", type=_COUNT, default=1_000_000)
     b.add_argument("--run-dir", default=None, help="checkpoints and logs (default .behaviour_runs/ROBOT-seedN)")
     b.add_argument("--export-dir", default=None, help="where the finished policy goes (default: inside the package)")
-    b.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    b.add_argument("--threads", type=_THREADS, default=1, help="torch CPU threads")
     b.set_defaults(func=_behaviour)
 
     from odrl_envs.datasets.collection import DEFAULT_FINETUNE_STEPS, DEFAULT_SOURCE_ENVS
 
     s = sub.add_parser("source", help="roll the medium policy out in {Robot}-source (stochastic actions)")
     s.add_argument("--robot", required=True, choices=["HalfCheetah", "Hopper", "Walker2d", "Ant"])
-    s.add_argument("--transitions", type=int, default=1_000_000)
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--n-envs", type=int, default=DEFAULT_SOURCE_ENVS, help="vectorized envs (changes the data)")
+    s.add_argument("--transitions", type=_COUNT, default=1_000_000)
+    s.add_argument("--seed", type=_SEED, default=0)
+    s.add_argument("--n-envs", type=cli_int(1, 1024), default=DEFAULT_SOURCE_ENVS, help="vectorized envs (changes the data)")
     s.add_argument("--policy-dir", default=None, help="behaviour policy directory (default: the shipped one)")
     s.add_argument("--out", default=None, help="output hdf5 (default: the data store's file)")
     s.add_argument("--overwrite", action="store_true", help="replace an existing output file")
-    s.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    s.add_argument("--threads", type=_THREADS, default=1, help="torch CPU threads")
     s.add_argument(
-        "--workers", type=int, default=None,
+        "--workers", type=cli_int(1, 256), default=None,
         help="processes stepping the envs (default: one per core from 20,000 transitions; the data do not depend on it)",
     )
     s.set_defaults(func=_source)
 
     t = sub.add_parser("target", help="fine-tune the medium policy in a target world, then collect there")
     t.add_argument("--task", required=True, help="target task id, e.g. HalfCheetah-gravity-0.5")
-    t.add_argument("--transitions", type=int, default=5_000)
+    t.add_argument("--transitions", type=_COUNT, default=5_000)
     t.add_argument(
-        "--finetune-steps", type=int, default=DEFAULT_FINETUNE_STEPS,
+        "--finetune-steps", type=cli_int(0, 100_000_000), default=DEFAULT_FINETUNE_STEPS,
         help=f"SAC steps in the target world before collecting (default {DEFAULT_FINETUNE_STEPS}; 0: source policy as is)",
     )
-    t.add_argument("--seed", type=int, default=0)
-    t.add_argument("--n-envs", type=int, default=None, help="vectorized envs (default: one per 1000 transitions, <= 8)")
+    t.add_argument("--seed", type=_SEED, default=0)
+    t.add_argument("--n-envs", type=cli_int(1, 1024), default=None, help="vectorized envs (default: one per 1000 transitions, <= 8)")
     t.add_argument("--policy-dir", default=None, help="behaviour policy directory (default: the shipped one)")
     t.add_argument("--out", default=None, help="output hdf5 (default: the data store's file)")
     t.add_argument("--overwrite", action="store_true", help="replace an existing output file")
-    t.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    t.add_argument("--threads", type=_THREADS, default=1, help="torch CPU threads")
     t.add_argument(
-        "--workers", type=int, default=None,
+        "--workers", type=cli_int(1, 256), default=None,
         help="processes stepping the envs (default: one per core from 20,000 transitions; the data do not depend on it)",
     )
     t.set_defaults(func=_target)
@@ -148,7 +168,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    return args.func(args)
+    try:
+        return args.func(args)
+    except (ValueError, KeyError, OSError) as exc:  # bad task, unwritable output, damaged policy files
+        msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
+        print(f"python -m odrl_envs.collect: error: {msg}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import os
 import tempfile
+import warnings
 from functools import lru_cache
 from typing import Any, Mapping
 
@@ -109,9 +110,21 @@ def xml_file_for(robot: str, shift: Shift) -> str:
     path = _PATHS.get(key)
     if path is not None and os.path.exists(path):
         return path
-    path = os.path.join(directory, f"{robot.lower()}-{key[1][:24]}.xml")
+    name = f"{robot.lower()}-{key[1][:24]}.xml"
+    path = os.path.join(directory, name)
     if not os.path.exists(path):
-        _write_atomic(path, text)
+        try:
+            _write_atomic(path, text)
+        except OSError as exc:  # a read-only or full cache: a private temporary one still works
+            fallback = os.path.join(tempfile.gettempdir(), f"odrl_envs-{os.getuid()}", "xml")
+            if os.path.abspath(directory) == fallback:
+                raise OSError(f"cannot write the world's XML to {directory} ({exc.strerror}); set ODRL_ENVS_CACHE "
+                              "to a writable directory") from None
+            warnings.warn(f"odrl_envs: XML cache {directory} is not writable ({exc.strerror}); using {fallback} "
+                          "(set ODRL_ENVS_CACHE to choose another)", stacklevel=2)
+            path = os.path.join(fallback, name)
+            if not os.path.exists(path):
+                _write_atomic(path, text)
     _PATHS[key] = path
     return path
 

@@ -141,6 +141,10 @@ def load(
     command = _command(name, kind, n, seed, ft)
     if not build:
         raise FileNotFoundError(f"no {kind} dataset for {name} at {file}; build it with `{command}` or pass build=True")
+    from odrl_envs.atomic import check_writable_dir
+
+    check_writable_dir(os.path.dirname(file), "the data directory",
+                       "set ODRL_DATA_DIR to a writable directory (collecting would be lost on the first write)")
     print(f"odrl_envs: building the {kind} dataset of {name} ({n} transitions, seed {seed}) -> {file}", file=sys.stderr)
     if kind == "source":
         from odrl_envs.datasets.collection import DEFAULT_SOURCE_ENVS, collect_source
