@@ -27,6 +27,7 @@ from cedge_agent.diffusion import TrajectoryPrior
 from cedge_agent.energies import EnergySet
 from cedge_agent.sampler import GuidedSampler
 
+OBS_Z_CLIP = 1e3  # normalized observations are clipped to this many data standard deviations
 PLANNER_JSON = "planner.json"
 
 
@@ -91,7 +92,9 @@ class CEDGEPlanner:
         segments (B, H, obs+act))."""
         # without a return energy to rank by, one candidate is all the planner can use
         b, c = obs.shape[0], self.guidance.n_candidates if self.energies is not None else 1
-        first = self.prior.normalizer.normalize(obs.to(self.device, torch.float32)).repeat_interleave(c, dim=0)
+        # |z| <= OBS_Z_CLIP: an observation far outside the data still plans to finite actions
+        first = self.prior.normalizer.normalize(obs.to(self.device, torch.float32)).clamp(-OBS_Z_CLIP, OBS_Z_CLIP)
+        first = first.repeat_interleave(c, dim=0)
         out = self.sampler.sample(first_obs=first, generator=generator or self.generator)
         traj = out.trajectories.view(b, c, self.prior.horizon, -1)
         if self.energies is not None:
@@ -116,8 +119,10 @@ class CEDGEPlanner:
         if obs.ndim != 2 or obs.shape[1] != od:
             raise ValueError(f"observation must have shape ({od},) or (n_envs, {od}), got {np.asarray(observation).shape}; "
                              "is this planner for another robot/task?")
+        if obs.shape[0] == 0:
+            raise ValueError(f"observation batch is empty (shape {obs.shape}); pass at least one observation")
         if not np.isfinite(obs).all():
-            raise ValueError("observation holds NaN/inf values")
+            raise ValueError("observation holds NaN/inf values (float32); the env or its wrapper produced them")
         gen = None
         if deterministic:
             gen = torch.Generator(device=self.device)
@@ -127,6 +132,9 @@ class CEDGEPlanner:
         else:
             act = self._next_planned_action(obs, episode_start, gen)
         act = act.cpu().numpy().astype(self.action_space.dtype, copy=False)
+        if not np.isfinite(act).all():  # never hand an env a NaN action
+            raise FloatingPointError("the planner produced non-finite actions; its prior or energies hold "
+                                     "non-finite weights (retrain them) or sampling overflowed in bfloat16")
         return (act[0] if single else act), state
 
     def _next_planned_action(self, obs: np.ndarray, episode_start: np.ndarray | None,

@@ -92,7 +92,13 @@ def _check_factor(name: str, value: float) -> float:
         raise ValueError(
             f"{name} must be a positive finite number (1.0 = unchanged), got {value!r}"
         )
+    if not FACTOR_RANGE[0] <= v <= FACTOR_RANGE[1]:
+        # far outside ODRL's 0.1-5.0; beyond this the edited XML's numbers stop being physical
+        raise ValueError(f"{name} {v:g} is outside [{FACTOR_RANGE[0]:g}, {FACTOR_RANGE[1]:g}] (ODRL uses 0.1 to 5.0)")
     return v
+
+
+FACTOR_RANGE = (1e-3, 1e3)
 
 
 @dataclass(frozen=True)

@@ -158,3 +158,22 @@ def test_non_finite_energy_loss_stops_before_anything_is_saved(saved_planner, tm
         train_energies(src, trg, prior, cfg, str(tmp_path), progress=False)
     assert not os.path.exists(tmp_path / "energies_ckpt.pt") and not os.path.exists(tmp_path / "energies")
     assert torch.isfinite(prior.norm_mean).all()
+
+
+def test_extreme_inputs_give_a_clear_error_or_finite_clipped_actions(saved_planner):
+    import numpy as np
+
+    from odrl_envs import make_shifted
+
+    d, src, _ = saved_planner
+    planner = CEDGEPlanner.load(str(d / "planner"))
+    with pytest.raises(ValueError, match="batch is empty"):
+        planner.predict(np.zeros((0, 17), np.float32))
+    with pytest.raises(ValueError, match="NaN/inf"):
+        planner.predict(np.full(17, np.nan))
+    far = np.full((2, 17), 1e30, np.float32)  # finite, absurdly far from the data
+    act, _ = planner.predict(far, deterministic=True)
+    assert np.isfinite(act).all() and (act >= -1).all() and (act <= 1).all()
+    for factor in (1e9, 1e-9, float("nan"), -2.0):
+        with pytest.raises(ValueError, match="gravity"):
+            make_shifted("HalfCheetah", gravity=factor)
