@@ -216,3 +216,39 @@ def test_cli_source_prints_what_it_wrote_and_refuses_to_overwrite(policy_dir, tm
     assert f"{ds.metadata['return_mean']:.1f}" in printed and "normalized score" in printed
     with pytest.raises(SystemExit, match="--overwrite"):
         collect.main(argv)
+
+
+def test_killing_the_parent_ends_its_collection_workers(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    script = (
+        "import numpy as np\n"
+        "from odrl_envs.datasets.collection import rollout\n"
+        "rollout(lambda obs: np.zeros((len(obs), 3)), 'Hopper-source', 10_000_000, n_envs=2, progress=False, "
+        "workers=2)\n"
+    )
+    parent = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        children: list[int] = []
+        deadline = time.time() + 60
+        while time.time() < deadline and len(children) < 2:
+            out = subprocess.run(["pgrep", "-P", str(parent.pid)], capture_output=True, text=True).stdout
+            children = [int(p) for p in out.split()]
+            time.sleep(0.2)
+        assert len(children) == 2, "the workers never started"
+        time.sleep(1.0)  # the workers are stepping their envs now
+        parent.send_signal(signal.SIGKILL)
+        parent.wait()
+        deadline = time.time() + 10
+        alive = children
+        while time.time() < deadline and alive:
+            alive = [c for c in alive if os.path.exists(f"/proc/{c}") and
+                     open(f"/proc/{c}/stat").read().split(")")[1].split()[0] != "Z"]
+            time.sleep(0.2)
+        assert not alive, f"workers {alive} outlived their killed parent"
+    finally:
+        if parent.poll() is None:
+            parent.kill()

@@ -21,6 +21,8 @@ from __future__ import annotations
 import hashlib
 import math
 import os
+import signal
+import sys
 import time
 from typing import Any, Callable
 
@@ -266,16 +268,33 @@ def _assemble(shares: list[dict[str, Any]], n_transitions: int) -> tuple[dict[st
     return arrays, stats
 
 
-def _worker_main(policy, env_id, lo, hi, n_envs, steps, seed, progress, conn, other_conns) -> None:
+def _die_with_parent(parent_pid: int) -> None:
+    """End this worker when its parent dies, however it dies (kill -9 included): Linux's
+    PR_SET_PDEATHSIG has the kernel send SIGKILL; elsewhere the step callback polls the parent."""
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # 1 = PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            pass
+    if os.getppid() != parent_pid:  # the parent died before the line above took effect
+        os._exit(1)
+
+
+def _worker_main(policy, env_id, lo, hi, n_envs, steps, seed, progress, conn, other_conns, parent_pid) -> None:
     # Hold no other worker's pipe: a worker that dies mid-send must leave its pipe with no writer,
     # so the parent's receive ends in EOFError instead of waiting forever.
     for other in other_conns:
         other.close()
+    _die_with_parent(parent_pid)
     torch.set_num_threads(1)
     try:
 
         def on_step(n: int) -> None:
             progress.value += n  # this worker's own counter: no lock a killed worker could hold
+            if os.getppid() != parent_pid:  # orphaned: nobody will read the result
+                os._exit(1)
 
         result = ("ok", _run_envs(policy, env_id, lo, hi, n_envs, steps, seed, on_step))
     except BaseException:  # report any failure to the parent instead of dying silently
@@ -301,7 +320,7 @@ def _run_in_workers(policy, env_id, n_envs, steps, seed, workers, bar) -> list[d
         others = [send for j, (_, send) in enumerate(pipes) if j != k]
         procs.append(ctx.Process(
             target=_worker_main,
-            args=(policy, env_id, lo, hi, n_envs, steps, seed, progress[k], pipes[k][1], others),
+            args=(policy, env_id, lo, hi, n_envs, steps, seed, progress[k], pipes[k][1], others, os.getpid()),
             daemon=True,
         ))
     shares: dict[int, Any] = {}
