@@ -209,7 +209,7 @@ def episode_return_scale(data: Mapping[str, np.ndarray]) -> float:
             "episode_return_scale: need at least two episodes with different returns; "
             f"got {len(returns)} episode(s)"
         )
-    return 1000.0 / spread
+    return float(1000.0 / spread)  # a Python float: the same value and type after a JSON round trip
 
 
 def dataset_fingerprint(datasets: Sequence[Mapping[str, np.ndarray]]) -> str:
@@ -365,7 +365,9 @@ class IQL:
         act = self.squash_actions(np.asarray(data["actions"], np.float32))
         act = np.clip(act, -1.0 + c.action_clip_eps, 1.0 - c.action_clip_eps)
         u = np.arctanh(act.astype(np.float64)).astype(np.float32)
-        r = np.asarray(data["rewards"], np.float32).reshape(-1, 1) * c.reward_scale + c.reward_bias
+        # in float64 whatever type the scale has: a numpy float64 scale (fresh run) and the same value
+        # read back from JSON as a Python float (resumed run) must give the same float32 rewards
+        r = np.asarray(data["rewards"], np.float64).reshape(-1, 1) * float(c.reward_scale) + float(c.reward_bias)
         d = np.asarray(data["terminals"]).reshape(-1, 1).astype(np.float32)
         packed = np.concatenate([obs, act, u, r, nxt, d], axis=1).astype(np.float32)
         return torch.as_tensor(packed, device=self.device)

@@ -107,6 +107,22 @@ def test_resume_continues_exactly(tmp_path):
     assert steps == [20, 40, 60]
 
 
+def test_resume_is_bit_exact_with_the_pipelines_numpy_reward_scale(tmp_path):
+    # the pipeline passes episode_return_scale's value; a resumed run reads it back from JSON as a
+    # Python float. Rewards scaled in float32 by one and float64 by the other used to drift apart.
+    data = [bandit(500, 0), bandit(300, 5)]
+    for i, d in enumerate(data):  # continuous rewards: float32 and float64 scaling round differently
+        d["rewards"] = d["rewards"] + np.random.default_rng(i).normal(0, 0.3, len(d["rewards"])).astype(np.float32)
+    cfg = dataclasses.replace(SMALL, max_steps=40, log_every=10, checkpoint_every=20,
+                              reward_scale=np.float64(1000.0 / 3.7))
+    straight = train_iql(data, tmp_path / "a", cfg, batch_sizes=[32, 16], progress=False, export=False)
+    train_iql(data, tmp_path / "b", cfg, batch_sizes=[32, 16], progress=False, export=False, stop_at_step=20)
+    resumed = train_iql(data, tmp_path / "b", cfg, batch_sizes=[32, 16], progress=False, export=False)
+    for p, q in zip([*straight.actor.parameters(), *straight.q.parameters(), *straight.v.parameters()],
+                    [*resumed.actor.parameters(), *resumed.q.parameters(), *resumed.v.parameters()]):
+        assert torch.equal(p, q)
+
+
 def test_mixed_sampler_draws_the_stated_batch_per_dataset():
     a = torch.zeros(100, 4)
     b = torch.ones(7, 4)
