@@ -197,7 +197,7 @@ class GuidanceConfig:
             "lambda_return": weight, "lambda_policy": weight, "guidance_scale": weight,
             "guidance_clip": optional(number(0, 1e6, lo_open=True)), "form": one_of("score", "mean", "x0"),
             "normalize_terms": boolean, "stop_grad_steps": integer(0, 1000), "skip_noisiest": integer(0, 1000),
-            "temperature": number(0, 10, lo_open=True), "policy_state_grad": boolean,
+            "temperature": number(0, 10), "policy_state_grad": boolean,
             "n_candidates": integer(1, 4096), "dtype": DTYPE, "compile": boolean,
         })
 

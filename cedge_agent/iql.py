@@ -85,7 +85,7 @@ class IQLConfig:
     def __post_init__(self) -> None:
         check_fields(self, {})  # every float finite
         checks = {
-            "hidden_dim": self.hidden_dim > 0,
+            "hidden_dim": 0 < self.hidden_dim <= 8192,
             "lr": self.lr > 0,
             "gamma": 0 <= self.gamma <= 1,
             "tau": 0 < self.tau <= 1,

@@ -48,7 +48,7 @@ class RewardConfig:
     def __post_init__(self) -> None:
         check_fields(self, {})  # every float finite
         bad = [k for k, ok in {
-            "hidden_dim": self.hidden_dim > 0, "lr": self.lr > 0, "batch_size": self.batch_size > 0,
+            "hidden_dim": 0 < self.hidden_dim <= 8192, "lr": self.lr > 0, "batch_size": self.batch_size > 0,
             "steps": self.steps > 0, "holdout_fraction": 0 <= self.holdout_fraction < 0.5,
             "obs_std_min": self.obs_std_min > 0, "log_every": self.log_every > 0,
             "checkpoint_every": self.checkpoint_every > 0,

@@ -214,8 +214,9 @@ def test_cli_source_prints_what_it_wrote_and_refuses_to_overwrite(policy_dir, tm
     ds = read_dataset(out)
     assert out in printed and "1000 transitions, 1 episodes" in printed
     assert f"{ds.metadata['return_mean']:.1f}" in printed and "normalized score" in printed
-    with pytest.raises(SystemExit, match="--overwrite"):
-        collect.main(argv)
+    assert collect.main(argv) == 2  # one line, nothing overwritten
+    assert "--overwrite" in capsys.readouterr().err
+    assert read_dataset(out).metadata["content_sha256"] == ds.metadata["content_sha256"]
 
 
 def test_killing_the_parent_ends_its_collection_workers(tmp_path):

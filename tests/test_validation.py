@@ -34,6 +34,7 @@ _threads = pytest.fixture(scope="module", autouse=True)(one_thread)
     ("cedge.guidance.n_candidates=100000000", "n_candidates"),
     ("cedge.guidance.guidance_scale=nan", "guidance_scale"),
     ("cedge.guidance.temperature=inf", "temperature"),
+    ("cedge.guidance.temperature=-0.5", "temperature"),
     ("cedge.guidance.form=gradient", "form"),
     ("eval.max_episode_steps=-5", "max_episode_steps"),
     ("eval.episodes=0", "episodes"),
