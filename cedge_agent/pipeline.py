@@ -493,7 +493,8 @@ class Pipeline:
                 "quality": metadata.get("quality")}, False
 
     def stage_iql(self) -> tuple[dict, bool]:
-        from cedge_agent.iql import episode_return_scale, train_iql
+        from cedge_agent.iql import train_iql
+        from cedge_agent.offline_rl import episode_return_scale
         from odrl_envs import datasets, make
 
         source, target = self.datasets()
