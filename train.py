@@ -26,7 +26,7 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", default=None, help="target world id, e.g. HalfCheetah-gravity-0.5 (ODRL spellings work)")
     p.add_argument("--method", default=None, choices=METHODS)
-    p.add_argument("--data", default="source+target", choices=DATA_CHOICES, help="datasets for --method iql")
+    p.add_argument("--data", default="source+target", choices=DATA_CHOICES, help="datasets for --method iql / td3bc")
     p.add_argument("--guidance", default="all", choices=GUIDANCE_CHOICES, help="energy terms (the paper's ablations)")
     p.add_argument("--preset", default="cpu", choices=PRESETS)
     p.add_argument("--seed", type=cli_int(0, 2**31 - 1), default=0)

@@ -40,7 +40,7 @@ import torch
 from torch import nn
 
 from cedge_agent.offline_rl import (
-    OfflineLearner, TwinQ, compiled, fold_normalizer, mlp, spaces_only_env, train_offline,
+    OfflineLearner, TwinQ, compiled, fold_normalizer, mlp, save_sb3_atomic, spaces_only_env, train_offline,
 )
 from cedge_agent.validation import check_fields
 
@@ -343,11 +343,4 @@ def export_sb3(learner: IQL, path: str | os.PathLike, task: str | None = None) -
         for sb3_critic, ours in ((model.policy.critic, learner.q), (model.policy.critic_target, learner.q_target)):
             for i in range(2):
                 sb3_critic.q_networks[i].load_state_dict(folded_state(ours.member_state(i), obs_dim))
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    stem = path.with_suffix("") if path.suffix == ".zip" else path
-    final = stem.with_name(stem.name + ".zip")
-    tmp = stem.with_name(f".{stem.name}.tmp{os.getpid()}.zip")  # SB3 keeps an existing suffix
-    model.save(tmp)
-    os.replace(tmp, final)
-    return final
+    return save_sb3_atomic(model, path)

@@ -585,3 +585,15 @@ def spaces_only_env(observation_space: Any, action_space: Any) -> Any:
             return np.zeros(self.observation_space.shape, self.observation_space.dtype), 0.0, True, False, {}
 
     return _SpacesOnly()
+
+
+def save_sb3_atomic(model: Any, path: str | os.PathLike) -> Path:
+    """``model.save`` under a temporary name, then renamed: a crash never leaves half a zip."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    stem = path.with_suffix("") if path.suffix == ".zip" else path
+    final = stem.with_name(stem.name + ".zip")
+    tmp = stem.with_name(f".{stem.name}.tmp{os.getpid()}.zip")  # SB3 keeps an existing suffix
+    model.save(tmp)
+    os.replace(tmp, final)
+    return final

@@ -6,6 +6,8 @@ Methods and the stages they run, in order:
     cedge-policy   data, prior (source), energies, reward, synthetic, iql, evaluate
     diffuser       data, prior (source + target), energies, planner (return-to-go value guidance), evaluate
     iql            data, iql (on --data: source, target or source+target), evaluate
+    td3bc          data, td3bc (on --data), evaluate
+    dara           data, dara (domain classifiers), iql (reward-augmented source + target), evaluate
 
 The prior is the expensive part and depends only on the robot, its training data and its config,
 so it lives in a shared cache (`runs/priors/` by default) under a key made of those, and every
@@ -27,6 +29,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from cedge_agent.baselines.dara import DARAConfig
+from cedge_agent.baselines.td3bc import TD3BCConfig
 from cedge_agent.config import CEDGEConfig, GuidanceConfig, diffuser_guidance, make_config, prior_config_from_dict
 from cedge_agent.iql import IQLConfig
 from cedge_agent.rewards import RewardConfig
@@ -34,7 +38,7 @@ from cedge_agent.runs import Run, sha256_json
 from cedge_agent.synthetic import SyntheticConfig
 from cedge_agent.validation import SEED, boolean, check_fields, integer, optional
 
-METHODS = ("cedge-planner", "cedge-policy", "diffuser", "iql")
+METHODS = ("cedge-planner", "cedge-policy", "diffuser", "iql", "td3bc", "dara")
 GUIDANCE_CHOICES = ("all", "none", "domain", "return", "policy")
 DATA_CHOICES = ("source", "target", "source+target")
 PRESETS = ("paper", "cpu", "quickstart", "smoke")
@@ -80,6 +84,8 @@ class PipelineConfig:
     reward: RewardConfig = field(default_factory=RewardConfig)
     synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)
     iql: IQLConfig = field(default_factory=IQLConfig)
+    td3bc: TD3BCConfig = field(default_factory=lambda: TD3BCConfig(max_steps=500_000))
+    dara: DARAConfig = field(default_factory=DARAConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     # IQL's locomotion reward scaling: rewards x 1000 / (max - min episode return of the real data).
     iql_reward_normalization: bool = True
@@ -119,6 +125,8 @@ def preset_config(preset: str, task: str, seed: int = 0) -> PipelineConfig:
             reward=RewardConfig(seed=seed),
             synthetic=SyntheticConfig(seed=seed),
             iql=dataclasses.replace(IQLConfig(), seed=seed, compile=True),
+            td3bc=TD3BCConfig(max_steps=500_000, seed=seed, compile=True),
+            dara=DARAConfig(seed=seed),
         )
     if preset == "cpu":
         return PipelineConfig(
@@ -127,6 +135,8 @@ def preset_config(preset: str, task: str, seed: int = 0) -> PipelineConfig:
             reward=RewardConfig(steps=5_000, log_every=500, checkpoint_every=2_500, seed=seed),
             synthetic=SyntheticConfig(budget_transitions=200_000, seed=seed),
             iql=dataclasses.replace(IQLConfig(), max_steps=30_000, seed=seed, **_iql_intervals(30_000)),
+            td3bc=TD3BCConfig(max_steps=30_000, seed=seed, **_iql_intervals(30_000)),
+            dara=DARAConfig(steps=5_000, ckpt_every=1_000, seed=seed),
             eval=EvalConfig(episodes=10, n_envs=5, planner_episodes=5),
         )
     if preset == "quickstart":
@@ -145,6 +155,8 @@ def preset_config(preset: str, task: str, seed: int = 0) -> PipelineConfig:
             synthetic=SyntheticConfig(budget_transitions=30_000, batch_segments=1024, unguided_segments=512,
                                       quality_transitions=500, seed=seed),
             iql=dataclasses.replace(IQLConfig(), max_steps=5_000, seed=seed, **_iql_intervals(5_000)),
+            td3bc=TD3BCConfig(max_steps=5_000, seed=seed, **_iql_intervals(5_000)),
+            dara=DARAConfig(steps=1_000, ckpt_every=500, seed=seed),
             eval=EvalConfig(episodes=2, n_envs=2, planner_episodes=1),
             planner_replan_every=2,
         )
@@ -156,6 +168,8 @@ def preset_config(preset: str, task: str, seed: int = 0) -> PipelineConfig:
         synthetic=SyntheticConfig(budget_transitions=600, batch_segments=64, unguided_segments=32,
                                   quality_transitions=50, seed=seed),
         iql=dataclasses.replace(IQLConfig(), max_steps=60, hidden_dim=32, seed=seed, **_iql_intervals(60)),
+        td3bc=TD3BCConfig(max_steps=60, hidden_dim=32, seed=seed, **_iql_intervals(60)),
+        dara=DARAConfig(steps=50, hidden=32, log_every=10, ckpt_every=25, seed=seed),
         eval=EvalConfig(episodes=1, n_envs=1, planner_episodes=1, max_episode_steps=25),
     )
 
@@ -254,12 +268,15 @@ class RunSpec:
             raise ValueError(f"data {self.data!r} unknown; expected one of {', '.join(DATA_CHOICES)}")
         if self.preset not in PRESETS:
             raise ValueError(f"preset {self.preset!r} unknown; expected one of {', '.join(PRESETS)}")
+        if self.data != "source+target" and self.method not in ("iql", "td3bc"):
+            raise ValueError(f"--data {self.data}: only iql and td3bc take a choice of data; {self.method} trains on "
+                             "what the method defines")
 
     @property
     def label(self) -> str:
         """The method's name in reports: the paper's method names and ablations."""
-        if self.method == "iql":
-            return f"iql[{self.data}]"
+        if self.method in ("iql", "td3bc"):
+            return f"{self.method}[{self.data}]"
         if self.method == "diffuser":
             return "diffuser"
         return self.method if self.guidance == "all" else f"{self.method}[{self.guidance}]"
@@ -495,19 +512,20 @@ class Pipeline:
     def stage_iql(self) -> tuple[dict, bool]:
         from cedge_agent.iql import train_iql
         from cedge_agent.offline_rl import episode_return_scale
-        from odrl_envs import datasets, make
+        from odrl_envs import datasets
 
         source, target = self.datasets()
         if self.spec.method == "cedge-policy":
             synthetic = datasets.read_dataset(self.run.outputs("synthetic")["path"], task=self.spec.task)
             train_sets, names = [synthetic, target], ["synthetic", "target"]
+        elif self.spec.method == "dara":
+            from cedge_agent.baselines.dara import augment_rewards, load_classifiers
+
+            clf, dara_config = load_classifiers(self.path("dara"), self.device)
+            train_sets, names = [augment_rewards(source, clf, dara_config), target], ["source (DARA)", "target"]
         else:
-            choice = {"source": ([source], ["source"]), "target": ([target], ["target"]),
-                      "source+target": ([source, target], ["source", "target"])}
-            train_sets, names = choice[self.spec.data]
-        env = make(self.spec.task)
-        low, high = env.action_space.low, env.action_space.high
-        env.close()
+            train_sets, names = self._chosen_data()
+        low, high = self._action_bounds()
         eval_env = self.spec.task if self.config.iql.eval_every > 0 else None  # periodic evaluation, if asked for
         iql_config = self.config.iql
         if self.config.iql_reward_normalization:
@@ -517,10 +535,43 @@ class Pipeline:
                   task=self.spec.task, device=self.device, progress=self.progress, dataset_names=names)
         return {"agent": self.path("iql", "policy.zip"), "kind": "sb3"}, False
 
+    def _chosen_data(self) -> tuple[list, list[str]]:
+        source, target = self.datasets()
+        choice = {"source": ([source], ["source"]), "target": ([target], ["target"]),
+                  "source+target": ([source, target], ["source", "target"])}
+        return choice[self.spec.data]
+
+    def _action_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        from odrl_envs import make
+
+        env = make(self.spec.task)
+        low, high = env.action_space.low, env.action_space.high
+        env.close()
+        return low, high
+
+    def stage_td3bc(self) -> tuple[dict, bool]:
+        from cedge_agent.baselines.td3bc import train_td3bc
+
+        train_sets, names = self._chosen_data()
+        low, high = self._action_bounds()
+        config = self.config.td3bc
+        train_td3bc(train_sets, self.path("td3bc"), config, action_low=low, action_high=high,
+                    eval_env=self.spec.task if config.eval_every > 0 else None, task=self.spec.task, device=self.device,
+                    progress=self.progress, dataset_names=names)
+        return {"agent": self.path("td3bc", "policy.zip"), "kind": "sb3"}, False
+
+    def stage_dara(self) -> tuple[dict, bool]:
+        from cedge_agent.baselines.dara import penalty_summary, train_classifiers
+
+        source, target = self.datasets()
+        clf = train_classifiers(source, target, self.config.dara, self.path("dara"), device=self.device,
+                                progress=self.progress)
+        return {"dir": self.path("dara"), **penalty_summary(clf, source, target)}, False
+
     def stage_evaluate(self) -> tuple[dict, bool]:
         from odrl_envs.evaluation import evaluate
 
-        agent_stage = "planner" if self.spec.method in ("cedge-planner", "diffuser") else "iql"
+        agent_stage = agent_stage_of(self.spec.method)
         out = self.run.outputs(agent_stage)
         agent = load_agent(out["agent"], device=self.device)
         ec = self.config.eval
@@ -539,6 +590,8 @@ class Pipeline:
             "diffuser": ["data", "prior", "energies", "planner", "evaluate"],
             "cedge-policy": ["data", "prior", "energies", "reward", "synthetic", "iql", "evaluate"],
             "iql": ["data", "iql", "evaluate"],
+            "td3bc": ["data", "td3bc", "evaluate"],
+            "dara": ["data", "dara", "iql", "evaluate"],
         }[self.spec.method]
 
     def execute(self, evaluate: bool = True) -> dict:
@@ -565,6 +618,11 @@ def _exclusive(lock_path: str):
             yield
         finally:
             fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def agent_stage_of(method: str) -> str:
+    """The stage whose output is the method's agent."""
+    return {"cedge-planner": "planner", "diffuser": "planner", "td3bc": "td3bc"}.get(method, "iql")
 
 
 def agent_task(agent) -> str | None:

@@ -1,0 +1,159 @@
+"""TD3-BC and DARA: losses against closed forms, delayed actor, exact resume, SB3 export, CLI runs."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from cedge_agent.baselines.dara import DARAConfig, augment_rewards, dynamics_log_ratio, train_classifiers
+from cedge_agent.baselines.td3bc import TD3BC, TD3BCConfig, export_td3, train_td3bc
+from cedge_agent.energies import DomainEnergy
+from test_cedge_helpers import one_thread, rollout_dataset
+from test_iql import bandit
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, REPO)
+_threads = pytest.fixture(scope="module", autouse=True)(one_thread)
+
+SMALL = TD3BCConfig(hidden_dim=16, batch_size=32, max_steps=40, log_every=10, checkpoint_every=20, eval_every=0)
+
+
+def _constant_last_layers(learner: TD3BC, q_value: float, q_target_value: float) -> None:
+    """Q == q_value and Q' == q_target_value everywhere, pi == 0 (zero last layers, set biases)."""
+    with torch.no_grad():
+        for twin, value in ((learner.q, q_value), (learner.q_target, q_target_value)):
+            twin.weights[-1].zero_()
+            twin.biases[-1].fill_(value)
+        learner.actor.net[-1].weight.zero_()
+        learner.actor.net[-1].bias.zero_()
+
+
+def _batch(learner: TD3BC, n: int = 64, seed: int = 0) -> torch.Tensor:
+    return learner.pack_transitions(bandit(n, seed))[:n]
+
+
+def test_td3bc_actor_loss_normalizes_q_by_its_mean_magnitude():
+    learner = TD3BC(3, 1, dataclasses.replace(SMALL, alpha=2.5))
+    _constant_last_layers(learner, q_value=123.0, q_target_value=0.0)
+    batch = _batch(learner)
+    loss, bc, q_mean = learner.actor_loss(batch)
+    act = batch[:, 3:4]
+    # lambda = alpha / |Q|: the Q term is -alpha whatever Q's scale; pi = 0, so BC = mean a^2
+    assert bc.item() == pytest.approx(act.square().mean().item(), rel=1e-6)
+    assert loss.item() == pytest.approx(-2.5 + act.square().mean().item(), rel=1e-5)
+    assert q_mean.item() == pytest.approx(123.0, rel=1e-5)
+
+
+def test_td3bc_critic_target_is_the_smoothed_min_of_the_target_critics():
+    c = dataclasses.replace(SMALL, gamma=0.9)
+    learner = TD3BC(3, 1, c)
+    _constant_last_layers(learner, q_value=1.0, q_target_value=5.0)
+    batch = _batch(learner)
+    rew, done = batch[:, 3 + 2], batch[:, -1]
+    y = rew + 0.9 * (1 - done) * 5.0
+    eps = torch.full((len(batch), 1), 0.3)
+    loss = learner.critic_loss(batch, eps)
+    assert loss.item() == pytest.approx(2 * (1.0 - y).square().mean().item(), rel=1e-5)  # both critics
+
+
+def test_td3bc_actor_and_targets_move_only_every_policy_freq_steps():
+    learner = TD3BC(3, 1, dataclasses.replace(SMALL, policy_freq=2))
+    batch = _batch(learner)
+    before = [p.clone() for p in learner.actor.parameters()]
+    target_before = [p.clone() for p in learner.q_target.parameters()]
+    learner.update(batch)
+    assert all(torch.equal(a, b) for a, b in zip(before, learner.actor.parameters()))
+    assert all(torch.equal(a, b) for a, b in zip(target_before, learner.q_target.parameters()))
+    learner.update(batch)
+    assert not all(torch.equal(a, b) for a, b in zip(before, learner.actor.parameters()))
+    assert not all(torch.equal(a, b) for a, b in zip(target_before, learner.q_target.parameters()))
+
+
+def test_td3bc_resume_is_bit_exact(tmp_path):
+    data = [bandit(400, 0), bandit(200, 5)]
+    straight = train_td3bc(data, tmp_path / "a", SMALL, batch_sizes=[32, 16], progress=False, export=False)
+    train_td3bc(data, tmp_path / "b", SMALL, batch_sizes=[32, 16], progress=False, export=False, stop_at_step=21)
+    resumed = train_td3bc(data, tmp_path / "b", SMALL, batch_sizes=[32, 16], progress=False, export=False)
+    for p, q in zip([*straight.actor.parameters(), *straight.q.parameters(), *straight.actor_target.parameters()],
+                    [*resumed.actor.parameters(), *resumed.q.parameters(), *resumed.actor_target.parameters()]):
+        assert torch.equal(p, q)
+
+
+def test_td3bc_learns_the_bandits_best_action_and_exports_to_td3(tmp_path):
+    from stable_baselines3 import TD3
+
+    data = [bandit(2000, 0)]
+    cfg = dataclasses.replace(SMALL, hidden_dim=64, batch_size=128, max_steps=1500, alpha=10.0,
+                              log_every=500, checkpoint_every=1500)
+    learner = train_td3bc(data, tmp_path / "run", cfg, action_low=-2.0, action_high=2.0, progress=False, export=False)
+    obs = np.array([[1.5, 2.0, 2.0], [-1.5, 2.0, 2.0]], np.float32)
+    act = learner.predict(obs)[0]
+    assert act[0, 0] > 0 and act[1, 0] < 0  # +0.5 pays when s0 > 0, -0.5 when s0 < 0
+    path = export_td3(learner, tmp_path / "policy.zip", task="HalfCheetah-gravity-0.5")
+    model = TD3.load(path, device="cpu")
+    probe = np.random.default_rng(1).normal(size=(20, 3)).astype(np.float32) * 2
+    np.testing.assert_allclose(model.predict(probe, deterministic=True)[0], learner.predict(probe)[0], atol=1e-5)
+    assert model.odrl_task == "HalfCheetah-gravity-0.5"
+
+
+def _classifier_with_logits(z_sas: float, z_sa: float) -> DomainEnergy:
+    clf = DomainEnergy(3, 1, hidden=8)
+    with torch.no_grad():
+        for net, z in ((clf.clf_sas, z_sas), (clf.clf_sa, z_sa)):
+            net[-1].weight.zero_()
+            net[-1].bias.fill_(z)
+    return clf
+
+
+def test_dara_penalty_from_known_classifier_logits():
+    data = bandit(50, 0)
+    # logits are log p(trg)/p(src): Delta = log p(src|sas)/p(trg|sas) - log p(src|sa)/p(trg|sa) = z_sa - z_sas
+    np.testing.assert_allclose(dynamics_log_ratio(_classifier_with_logits(z_sas=-1.0, z_sa=2.0), data), 3.0, rtol=1e-6)
+    out = augment_rewards(data, _classifier_with_logits(z_sas=-1.0, z_sa=2.0), DARAConfig(eta=0.5))
+    np.testing.assert_allclose(out["rewards"], data["rewards"] - 1.5, rtol=1e-6)
+    clipped = augment_rewards(data, _classifier_with_logits(z_sas=-20.0, z_sa=20.0), DARAConfig(eta=0.1, penalty_clip=10))
+    np.testing.assert_allclose(clipped["rewards"], data["rewards"] - 1.0, rtol=1e-6)  # |Delta| = 40 clipped at 10
+    for key in ("observations", "actions", "next_observations", "terminals"):
+        np.testing.assert_array_equal(out[key], data[key])
+
+
+def test_dara_classifiers_find_source_transitions_more_source_like(tmp_path):
+    src = rollout_dataset(n_episodes=4, ep_len=100, seed=0)
+    trg = rollout_dataset("HalfCheetah-gravity-0.5", n_episodes=4, ep_len=100, seed=0)
+    cfg = DARAConfig(hidden=64, steps=600, batch_size=128, noise_std=0.1, lr=1e-3, log_every=100, ckpt_every=300)
+    clf = train_classifiers(src, trg, cfg, str(tmp_path), progress=False)
+    assert dynamics_log_ratio(clf, src).mean() > dynamics_log_ratio(clf, trg).mean()
+    # a second call resumes from the final checkpoint: the same weights, no training
+    again = train_classifiers(src, trg, cfg, str(tmp_path), progress=False)
+    for p, q in zip(clf.parameters(), again.parameters()):
+        assert torch.equal(p, q)
+
+
+@pytest.mark.parametrize("method, zip_class", [("td3bc", "TD3"), ("dara", "SAC")])
+def test_baselines_run_through_train_py_and_reload(method, zip_class, tmp_path, monkeypatch):
+    import stable_baselines3 as sb3
+
+    import evaluate as evaluate_cli
+    import train as train_cli
+
+    monkeypatch.setenv("ODRL_DATA_DIR", str(tmp_path / "data"))
+    run = tmp_path / "run"
+    argv = ["--task", "HalfCheetah-gravity-0.5", "--method", method, "--preset", "smoke", "--run-dir", str(run),
+            "--prior-cache", str(tmp_path / "priors")]
+    assert train_cli.main(argv) == 0
+    record = json.load(open(run / "run.json"))
+    assert all(s["status"] == "done" for s in record["stages"].values())
+    if method == "dara":
+        out = record["stages"]["dara"]["outputs"]
+        assert np.isfinite(out["delta_source_mean"]) and np.isfinite(out["delta_target_mean"])
+    agent_dir = "td3bc" if method == "td3bc" else "iql"
+    model = getattr(sb3, zip_class).load(run / agent_dir / "policy.zip", device="cpu")
+    assert model.predict(np.zeros(17, np.float32), deterministic=True)[0].shape == (6,)
+    assert evaluate_cli.main(["--run", str(run), "--episodes", "1", "--seeds", "3", "--n-envs", "1"]) == 0
+    assert train_cli.main(argv) == 0  # a rerun skips every stage
