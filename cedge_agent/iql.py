@@ -260,38 +260,16 @@ def train_iql(
     datasets: Sequence[Mapping[str, np.ndarray]],
     run_dir: str | os.PathLike,
     config: IQLConfig = IQLConfig(),
-    *,
-    batch_sizes: Sequence[int] | None = None,
-    action_low: np.ndarray | float = -1.0,
-    action_high: np.ndarray | float = 1.0,
-    eval_env: str | Callable[[], Any] | None = None,
-    eval_fn: Callable[[IQL], Mapping[str, float]] | None = None,
-    task: str | None = None,
-    device: str = "cpu",
-    resume: bool = True,
-    export: bool = True,
-    progress: bool = True,
-    dataset_names: Sequence[str] | None = None,
-    stop_at_step: int | None = None,
+    **kwargs: Any,
 ) -> IQL:
-    """Train IQL on the union of `datasets`, each contributing its own batch per step.
+    """Train IQL on the union of `datasets`, each contributing its own batch per step; the keyword
+    arguments (batch_sizes, action bounds, eval_env / eval_fn, task, device, resume, export,
+    progress, dataset_names, stop_at_step) are `cedge_agent.offline_rl.train_offline`'s.
 
-    datasets: D4RL-layout dicts (observations (N, obs) ... terminals (N,)); timeouts are not
-        dones. batch_sizes: one per dataset (default config.batch_size each).
-    action_low/high: the env's action bounds (dataset actions are in that scale).
-    eval_env: env id or factory for periodic deterministic evaluation (every config.eval_every
-        steps and at the end); eval_fn: alternatively any callable learner -> metrics dict.
     run_dir receives config.json, log.csv, checkpoint.pt (resumable, every checkpoint_every
-        steps), and at the end iql_final.pt (native weights) and, if export, policy.zip (SB3 SAC).
-    resume: continue from run_dir/checkpoint.pt if present (refused if config or data differ).
-    stop_at_step: end this call early at that step with a checkpoint (a time-sliced run; a later
-        call resumes); the final weights and the export are written only at config.max_steps.
+    steps), and at the end iql_final.pt (native weights) and, if export, policy.zip (SB3 SAC).
     """
-    return train_offline(
-        IQL, datasets, run_dir, config, loss_names=LOSS_NAMES, export_fn=export_sb3, batch_sizes=batch_sizes,
-        action_low=action_low, action_high=action_high, eval_env=eval_env, eval_fn=eval_fn, task=task, device=device,
-        resume=resume, export=export, progress=progress, dataset_names=dataset_names, stop_at_step=stop_at_step,
-    )
+    return train_offline(IQL, datasets, run_dir, config, loss_names=LOSS_NAMES, export_fn=export_sb3, **kwargs)
 
 
 # --------------------------------------------------------------------------------------------------

@@ -433,9 +433,22 @@ def train_offline(
     stop_at_step: int | None = None,
 ):
     """Train ``algo`` (an OfflineLearner subclass) on the union of ``datasets``, each contributing
-    its own batch per step; see ``cedge_agent.iql.train_iql`` for the arguments. The config needs
-    batch_size, max_steps, log_every, checkpoint_every, eval_every, eval_episodes, seed and
-    obs_std_min. ``loss_names``: the keys of ``update``'s result, logged in that order."""
+    its own batch per step. The config needs batch_size, max_steps, log_every, checkpoint_every,
+    eval_every, eval_episodes, seed and obs_std_min.
+
+    datasets: D4RL-layout dicts (observations (N, obs) ... terminals (N,)); timeouts are not
+        dones. batch_sizes: one per dataset (default config.batch_size each).
+    loss_names: the keys of ``update``'s result, logged in that order; export_fn(learner, path,
+        task) writes the final policy (e.g. an SB3 zip).
+    action_low/high: the env's action bounds (dataset actions are in that scale).
+    eval_env: env id or factory for periodic deterministic evaluation (every config.eval_every
+        steps and at the end); eval_fn: alternatively any callable learner -> metrics dict.
+    run_dir receives config.json, log.csv, checkpoint.pt (resumable, every checkpoint_every
+        steps), and at the end {name}_final.pt (native weights) and, if export, policy.zip.
+    resume: continue from run_dir/checkpoint.pt if present (refused if config or data differ).
+    stop_at_step: end this call early at that step with a checkpoint (a time-sliced run; a later
+        call resumes); the final weights and the export are written only at config.max_steps.
+    """
     from tqdm.auto import tqdm
 
     name = algo.NAME
