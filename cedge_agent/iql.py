@@ -167,11 +167,6 @@ class IQL(OfflineLearner):
     CONFIG = IQLConfig
     NETWORKS = ("actor", "q", "q_target", "v")
 
-    def __init__(self, obs_dim: int, act_dim: int, config: IQLConfig | None = None, obs_mean: np.ndarray | None = None,
-                 obs_std: np.ndarray | None = None, action_low: np.ndarray | float = -1.0,
-                 action_high: np.ndarray | float = 1.0, device: str | torch.device = "cpu") -> None:
-        super().__init__(obs_dim, act_dim, config or IQLConfig(), obs_mean, obs_std, action_low, action_high, device)
-
     def _build(self) -> None:
         c, obs_dim, act_dim = self.config, self.obs_dim, self.act_dim
         self.actor = Actor(obs_dim, act_dim, c.hidden_dim, c.log_std_min, c.log_std_max).to(self.device)

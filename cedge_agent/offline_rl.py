@@ -169,10 +169,11 @@ class OfflineLearner:
     CONFIG: type = object
     NETWORKS: tuple[str, ...] = ()  # attributes saved (and checked finite) as state dicts
 
-    def __init__(self, obs_dim: int, act_dim: int, config: Any, obs_mean: np.ndarray | None = None,
+    def __init__(self, obs_dim: int, act_dim: int, config: Any = None, obs_mean: np.ndarray | None = None,
                  obs_std: np.ndarray | None = None, action_low: np.ndarray | float = -1.0,
                  action_high: np.ndarray | float = 1.0, device: str | torch.device = "cpu") -> None:
-        self.obs_dim, self.act_dim, self.config = int(obs_dim), int(act_dim), config
+        self.obs_dim, self.act_dim = int(obs_dim), int(act_dim)
+        self.config = config if config is not None else self.CONFIG()  # the algorithm's defaults
         self.device = torch.device(device)
         self.obs_mean = np.zeros(obs_dim, np.float32) if obs_mean is None else np.asarray(obs_mean, np.float32)
         self.obs_std = np.ones(obs_dim, np.float32) if obs_std is None else np.asarray(obs_std, np.float32)
@@ -237,6 +238,10 @@ class OfflineLearner:
                 f"{self.NAME}.predict: observation shape {obs.shape} does not match the policy's "
                 f"(obs_dim={self.obs_dim},) or (n_envs, {self.obs_dim})"
             )
+        if obs.size == 0:
+            raise ValueError(f"{self.NAME}.predict: the observation batch is empty (shape {obs.shape})")
+        if not np.isfinite(obs).all():
+            raise ValueError(f"{self.NAME}.predict: observation holds NaN/inf values (float32)")
         x = torch.as_tensor(obs.reshape(-1, self.obs_dim), device=self.device)
         return (x - self._mean_t) / self._std_t, single
 

@@ -178,3 +178,17 @@ def test_extreme_inputs_give_a_clear_error_or_finite_clipped_actions(saved_plann
     for factor in (1e9, 1e-9, float("nan"), -2.0):
         with pytest.raises(ValueError, match="gravity"):
             make_shifted("HalfCheetah", gravity=factor)
+
+
+def test_offline_learners_refuse_empty_and_non_finite_observations():
+    import numpy as np
+
+    from cedge_agent.baselines.td3bc import TD3BC
+    from cedge_agent.iql import IQL
+
+    for learner in (IQL(3, 1), TD3BC(3, 1)):
+        with pytest.raises(ValueError, match="batch is empty"):
+            learner.predict(np.zeros((0, 3), np.float32))
+        with pytest.raises(ValueError, match="NaN/inf"):
+            learner.predict(np.array([1.0, np.inf, 0.0]))
+        assert np.isfinite(learner.predict(np.full(3, 1e30, np.float32))[0]).all()
