@@ -3,8 +3,8 @@
     python benchmarks/bench_baselines.py [--threads 2] [--window 200] [--repeats 5]
 
 For each learner (IQL for reference, TD3-BC; DARA's training is IQL's on augmented rewards plus
-its classifier pre-training, timed as classifier steps/s at 128 + 128) and each variant (float32
-eager, bfloat16 compiled), the median of --repeats windows of --window updates, variants
+its classifier pre-training, timed as classifier steps/s at 128 + 128; BOSA's two phases at its
+128 + 128 batch) and each variant (float32 eager, bfloat16 compiled), the median of --repeats windows of --window updates, variants
 interleaved so background load hits them alike. The load average is printed: other work on the
 same cores lowers every figure. Target (issue: baselines): >= 150 updates/s on 2 cores in the fast
 path.
@@ -19,6 +19,7 @@ import time
 import numpy as np
 import torch
 
+from cedge_agent.baselines.bosa import BOSA, BOSAConfig
 from cedge_agent.baselines.td3bc import TD3BC, TD3BCConfig
 from cedge_agent.energies import DomainEnergy
 from cedge_agent.iql import IQL, IQLConfig
@@ -37,6 +38,28 @@ def make(kind: str, dtype: str, compiled: bool):
     data[:, OBS : OBS + ACT] = data[:, OBS : OBS + ACT].tanh()
     data[:, -1] = 0.0
     return learner, MixedSampler([data[:100_000], data[100_000:]], [256, 256], 0)
+
+
+def bosa_rates(window: int, repeats: int) -> list[float]:
+    """BOSA's two phases at its own batch (128 + 128): VAE pre-training, then supported TD3."""
+    torch.manual_seed(0)
+    data = torch.randn(20_000, 2 * OBS + 2 * ACT + 2, generator=torch.Generator().manual_seed(0))
+    data[:, OBS : OBS + ACT] = data[:, OBS : OBS + ACT].tanh()
+    data[:, -1] = 0.0
+    sampler = MixedSampler([data[:10_000], data[10_000:]], [128, 128], 0)
+    out = []
+    for vae_steps, dtype in ((10**9 - 1, "float32"), (0, "float32"), (10**9 - 1, "bfloat16"), (0, "bfloat16")):
+        learner = BOSA(OBS, ACT, BOSAConfig(vae_steps=vae_steps, max_steps=10**9, matmul_dtype=dtype))
+        for _ in range(10):
+            learner.update(sampler.sample())
+        rates = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            for _ in range(window):
+                learner.update(sampler.sample())
+            rates.append(window / (time.perf_counter() - t0))
+        out.append(float(np.median(rates)))
+    return out
 
 
 def classifier_rate(window: int, repeats: int) -> float:
@@ -82,6 +105,10 @@ def main() -> None:
     for (kind, dtype, comp), r in rates.items():
         print(f"| {kind} | {dtype}{' compiled' if comp else ' eager'} | {np.median(r):.0f} |")
     print(f"| DARA classifiers | float32 eager (128 + 128) | {classifier_rate(args.window, args.repeats):.0f} |")
+    for (phase, dtype), rate in zip([("VAE pre-training", "float32"), ("supported TD3", "float32"),
+                                     ("VAE pre-training", "bfloat16"), ("supported TD3", "bfloat16")],
+                                    bosa_rates(args.window, args.repeats)):
+        print(f"| BOSA {phase} | {dtype} eager (128 + 128) | {rate:.0f} |")
 
 
 if __name__ == "__main__":

@@ -7,6 +7,7 @@ Methods and the stages they run, in order:
     diffuser       data, prior (source + target), energies, planner (return-to-go value guidance), evaluate
     iql            data, iql (on --data: source, target or source+target), evaluate
     td3bc          data, td3bc (on --data), evaluate
+    bosa           data, bosa (VAE supports pre-trained, then supported TD3 on source + target), evaluate
     dara           data, dara (domain classifiers), iql (reward-augmented source + target), evaluate
 
 The prior is the expensive part and depends only on the robot, its training data and its config,
@@ -29,6 +30,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from cedge_agent.baselines.bosa import BOSAConfig
 from cedge_agent.baselines.dara import DARAConfig
 from cedge_agent.baselines.td3bc import TD3BCConfig
 from cedge_agent.config import CEDGEConfig, GuidanceConfig, diffuser_guidance, make_config, prior_config_from_dict
@@ -38,7 +40,7 @@ from cedge_agent.runs import Run, sha256_json
 from cedge_agent.synthetic import SyntheticConfig
 from cedge_agent.validation import SEED, boolean, check_fields, integer, optional
 
-METHODS = ("cedge-planner", "cedge-policy", "diffuser", "iql", "td3bc", "dara")
+METHODS = ("cedge-planner", "cedge-policy", "diffuser", "iql", "td3bc", "dara", "bosa")
 GUIDANCE_CHOICES = ("all", "none", "domain", "return", "policy")
 DATA_CHOICES = ("source", "target", "source+target")
 PRESETS = ("paper", "cpu", "quickstart", "smoke")
@@ -86,6 +88,7 @@ class PipelineConfig:
     iql: IQLConfig = field(default_factory=IQLConfig)
     td3bc: TD3BCConfig = field(default_factory=lambda: TD3BCConfig(max_steps=500_000))
     dara: DARAConfig = field(default_factory=DARAConfig)
+    bosa: BOSAConfig = field(default_factory=BOSAConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     # IQL's locomotion reward scaling: rewards x 1000 / (max - min episode return of the real data).
     iql_reward_normalization: bool = True
@@ -127,6 +130,7 @@ def preset_config(preset: str, task: str, seed: int = 0) -> PipelineConfig:
             iql=dataclasses.replace(IQLConfig(), seed=seed, compile=True),
             td3bc=TD3BCConfig(max_steps=500_000, seed=seed, compile=True),
             dara=DARAConfig(seed=seed),
+            bosa=BOSAConfig(seed=seed),
         )
     if preset == "cpu":
         return PipelineConfig(
@@ -137,6 +141,9 @@ def preset_config(preset: str, task: str, seed: int = 0) -> PipelineConfig:
             iql=dataclasses.replace(IQLConfig(), max_steps=30_000, seed=seed, **_iql_intervals(30_000)),
             td3bc=TD3BCConfig(max_steps=30_000, seed=seed, **_iql_intervals(30_000)),
             dara=DARAConfig(steps=5_000, ckpt_every=1_000, seed=seed),
+            # a tenth of ODRL's budget, its share of VAE pre-training kept (1/5)
+            bosa=BOSAConfig(max_steps=50_000, vae_steps=10_000, matmul_dtype="bfloat16", seed=seed,
+                            **_iql_intervals(50_000)),
             eval=EvalConfig(episodes=10, n_envs=5, planner_episodes=5),
         )
     if preset == "quickstart":
@@ -157,6 +164,7 @@ def preset_config(preset: str, task: str, seed: int = 0) -> PipelineConfig:
             iql=dataclasses.replace(IQLConfig(), max_steps=5_000, seed=seed, **_iql_intervals(5_000)),
             td3bc=TD3BCConfig(max_steps=5_000, seed=seed, **_iql_intervals(5_000)),
             dara=DARAConfig(steps=1_000, ckpt_every=500, seed=seed),
+            bosa=BOSAConfig(max_steps=6_000, vae_steps=1_000, seed=seed, **_iql_intervals(6_000)),
             eval=EvalConfig(episodes=2, n_envs=2, planner_episodes=1),
             planner_replan_every=2,
         )
@@ -170,6 +178,8 @@ def preset_config(preset: str, task: str, seed: int = 0) -> PipelineConfig:
         iql=dataclasses.replace(IQLConfig(), max_steps=60, hidden_dim=32, seed=seed, **_iql_intervals(60)),
         td3bc=TD3BCConfig(max_steps=60, hidden_dim=32, seed=seed, **_iql_intervals(60)),
         dara=DARAConfig(steps=50, hidden=32, log_every=10, ckpt_every=25, seed=seed),
+        bosa=BOSAConfig(hidden_dim=32, vae_hidden=32, ensemble=2, batch_size=32, max_steps=60, vae_steps=20,
+                        seed=seed, **_iql_intervals(60)),
         eval=EvalConfig(episodes=1, n_envs=1, planner_episodes=1, max_episode_steps=25),
     )
 
@@ -560,6 +570,17 @@ class Pipeline:
                     progress=self.progress, dataset_names=names)
         return {"agent": self.path("td3bc", "policy.zip"), "kind": "sb3"}, False
 
+    def stage_bosa(self) -> tuple[dict, bool]:
+        from cedge_agent.baselines.bosa import train_bosa
+
+        source, target = self.datasets()
+        low, high = self._action_bounds()
+        config = self.config.bosa
+        train_bosa([source, target], self.path("bosa"), config, action_low=low, action_high=high,
+                   eval_env=self.spec.task if config.eval_every > 0 else None, task=self.spec.task, device=self.device,
+                   progress=self.progress, dataset_names=["source", "target"])
+        return {"agent": self.path("bosa", "policy.zip"), "kind": "sb3"}, False
+
     def stage_dara(self) -> tuple[dict, bool]:
         from cedge_agent.baselines.dara import penalty_summary, train_classifiers
 
@@ -592,6 +613,7 @@ class Pipeline:
             "iql": ["data", "iql", "evaluate"],
             "td3bc": ["data", "td3bc", "evaluate"],
             "dara": ["data", "dara", "iql", "evaluate"],
+            "bosa": ["data", "bosa", "evaluate"],
         }[self.spec.method]
 
     def execute(self, evaluate: bool = True) -> dict:
@@ -622,7 +644,7 @@ def _exclusive(lock_path: str):
 
 def agent_stage_of(method: str) -> str:
     """The stage whose output is the method's agent."""
-    return {"cedge-planner": "planner", "diffuser": "planner", "td3bc": "td3bc"}.get(method, "iql")
+    return {"cedge-planner": "planner", "diffuser": "planner", "td3bc": "td3bc", "bosa": "bosa"}.get(method, "iql")
 
 
 def agent_task(agent) -> str | None:

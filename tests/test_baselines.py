@@ -24,7 +24,7 @@ _threads = pytest.fixture(scope="module", autouse=True)(one_thread)
 SMALL = TD3BCConfig(hidden_dim=16, batch_size=32, max_steps=40, log_every=10, checkpoint_every=20, eval_every=0)
 
 
-def _constant_last_layers(learner: TD3BC, q_value: float, q_target_value: float) -> None:
+def _constant_last_layers(learner, q_value: float, q_target_value: float) -> None:
     """Q == q_value and Q' == q_target_value everywhere, pi == 0 (zero last layers, set biases)."""
     with torch.no_grad():
         for twin, value in ((learner.q, q_value), (learner.q_target, q_target_value)):
@@ -135,7 +135,7 @@ def test_dara_classifiers_find_source_transitions_more_source_like(tmp_path):
         assert torch.equal(p, q)
 
 
-@pytest.mark.parametrize("method, zip_class", [("td3bc", "TD3"), ("dara", "SAC")])
+@pytest.mark.parametrize("method, zip_class", [("td3bc", "TD3"), ("dara", "SAC"), ("bosa", "TD3")])
 def test_baselines_run_through_train_py_and_reload(method, zip_class, tmp_path, monkeypatch):
     import stable_baselines3 as sb3
 
@@ -152,8 +152,79 @@ def test_baselines_run_through_train_py_and_reload(method, zip_class, tmp_path, 
     if method == "dara":
         out = record["stages"]["dara"]["outputs"]
         assert np.isfinite(out["delta_source_mean"]) and np.isfinite(out["delta_target_mean"])
-    agent_dir = "td3bc" if method == "td3bc" else "iql"
+    agent_dir = {"td3bc": "td3bc", "bosa": "bosa"}.get(method, "iql")
     model = getattr(sb3, zip_class).load(run / agent_dir / "policy.zip", device="cpu")
     assert model.predict(np.zeros(17, np.float32), deterministic=True)[0].shape == (6,)
     assert evaluate_cli.main(["--run", str(run), "--episodes", "1", "--seeds", "3", "--n-envs", "1"]) == 0
     assert train_cli.main(argv) == 0  # a rerun skips every stage
+
+
+# ---- BOSA -------------------------------------------------------------------------------------------
+from cedge_agent.baselines.bosa import BOSA, BOSAConfig, ConditionalVAE, train_bosa  # noqa: E402
+
+BOSA_SMALL = BOSAConfig(hidden_dim=16, vae_hidden=16, ensemble=3, batch_size=16, max_steps=40, vae_steps=10,
+                        log_every=10, checkpoint_every=20, eval_every=0)
+
+
+def _constant_vae(vae: ConditionalVAE, decoded: float) -> None:
+    """Encoder q(z|c,x) = N(0, I) (the prior), decoder constant ``decoded``."""
+    with torch.no_grad():
+        for mlp_ in (vae.encoder, vae.decoder):
+            mlp_.weights[-1].zero_()
+            mlp_.biases[-1].zero_()
+        vae.decoder.biases[-1].fill_(decoded)
+
+
+def test_iwae_likelihood_matches_the_gaussian_closed_form():
+    vae = ConditionalVAE(cond_dim=3, x_dim=2, hidden=8, members=2)
+    _constant_vae(vae, decoded=0.5)
+    c, x = torch.randn(5, 3), torch.tensor([[0.5, 0.5], [1.5, 0.0], [0.0, 0.0], [2.0, -1.0], [0.5, 0.7]])
+    beta = 0.5
+    sigma = (beta / 4) ** 0.5
+    # q = prior, so log p(z) - log q(z) = 0 and the estimate is log N(x; 0.5, sigma) for any L
+    expected = (-0.5 * ((x - 0.5) / sigma) ** 2 - np.log(sigma) - 0.5 * np.log(2 * np.pi)).sum(-1)
+    for n in (1, 7):
+        ll = vae.log_likelihood(c, x, beta, n, torch.Generator().manual_seed(0))
+        assert ll.shape == (2, 5)
+        torch.testing.assert_close(ll, expected.expand(2, 5), rtol=1e-5, atol=1e-5)
+
+
+def test_bosa_filters_transitions_outside_the_target_dynamics_support_and_critic_closed_form():
+    learner = BOSA(3, 1, dataclasses.replace(BOSA_SMALL, conservation_coef=0.1, gamma=0.9))
+    _constant_vae(learner.vae_dyna, decoded=0.0)
+    batch = learner.pack_transitions({**bandit(32, 0), "next_observations": np.zeros((32, 3), np.float32)})[:32]
+    obs, act, _, rew, nxt, done = learner.split(batch)
+    nxt_far = nxt.clone()
+    nxt_far[:8] += 10.0  # 10 normalized units from the model's prediction in every dimension
+    mask = learner.support_mask(obs, act, nxt_far)
+    assert mask[:8].sum() == 0 and mask[8:].sum() > 0
+    # constant critics: Q == 2, Q' == 4; y = r + 0.9 (1 - d) 4; mask from the packed next states
+    _constant_last_layers(learner, q_value=2.0, q_target_value=4.0)
+    loss, ratio = learner.critic_loss(batch, torch.zeros(32, 1))
+    m = learner.support_mask(obs, act, nxt)
+    y = rew + 0.9 * (1 - done) * 4.0
+    td = 2 * (0.5 * m * (2.0 - y).square()).mean()
+    assert loss.item() == pytest.approx(td.item() + 0.1 * (2.0 + 2.0), rel=1e-5)
+    assert ratio.item() == pytest.approx(m.mean().item())
+
+
+def test_bosa_pretrains_its_vaes_before_touching_actor_and_critics_and_resumes_exactly(tmp_path):
+    data = [bandit(300, 0), bandit(200, 5)]
+    learner = BOSA(3, 1, BOSA_SMALL)
+    batch = torch.cat([learner.pack_transitions(d)[:16] for d in data])
+    actor0, q0 = [p.clone() for p in learner.actor.parameters()], [p.clone() for p in learner.q.parameters()]
+    vae0 = [p.clone() for p in learner.vae_dyna.parameters()]
+    for _ in range(BOSA_SMALL.vae_steps):
+        learner.update(batch)
+    assert all(torch.equal(a, b) for a, b in zip(actor0, learner.actor.parameters()))
+    assert all(torch.equal(a, b) for a, b in zip(q0, learner.q.parameters()))
+    assert not all(torch.equal(a, b) for a, b in zip(vae0, learner.vae_dyna.parameters()))
+    learner.update(batch)
+    assert not all(torch.equal(a, b) for a, b in zip(q0, learner.q.parameters()))
+
+    straight = train_bosa(data, tmp_path / "a", BOSA_SMALL, progress=False, export=False)
+    train_bosa(data, tmp_path / "b", BOSA_SMALL, progress=False, export=False, stop_at_step=23)
+    resumed = train_bosa(data, tmp_path / "b", BOSA_SMALL, progress=False, export=False)
+    for p, q in zip([*straight.actor.parameters(), *straight.q.parameters(), *straight.vae_policy.parameters()],
+                    [*resumed.actor.parameters(), *resumed.q.parameters(), *resumed.vae_policy.parameters()]):
+        assert torch.equal(p, q)
