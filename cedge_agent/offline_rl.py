@@ -15,7 +15,6 @@ An algorithm module subclasses `OfflineLearner` with its config, networks, `loss
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import hashlib
 import math
@@ -30,7 +29,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from odrl_envs.atomic import atomic_write, atomic_write_json
+from cedge_agent.checkpoints import CsvLog
+from odrl_envs.atomic import atomic_write, atomic_write_bytes, atomic_write_json
 
 REQUIRED_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals")
 EVAL_FIELDS = ("eval_return_mean", "eval_return_std", "eval_normalized_score")
@@ -499,9 +499,8 @@ def train_offline(
         mean, std = fit_normalizer(datasets, batch_sizes, config.obs_std_min)
         learner = algo(obs_dim, act_dim, config, mean, std, action_low, action_high, device)
         atomic_write_json(run_dir / "config.json", meta, indent=2, sort_keys=True, default=str)
-        _write_log(log_path, [], fields)
-    else:  # keep only the log rows the checkpoint covers
-        _write_log(log_path, [r for r in _read_log(log_path) if int(r["step"]) <= learner.step], fields)
+    # a fresh log, or on resume only the rows the checkpoint covers
+    log = CsvLog(str(log_path), list(fields), resume_step=learner.step)
 
     sampler = MixedSampler([learner.pack_transitions(d) for d in datasets], batch_sizes, config.seed)
     if sampler_state is not None:
@@ -537,7 +536,7 @@ def train_offline(
                                          "lower the learning rate or check the data's rewards")
             if is_eval and (eval_fn is not None or eval_env is not None):
                 row.update(evaluate())
-            _append_log(log_path, row, fields)
+            log.write(**row)
             bar.set_postfix({k: f"{row[k]:.3g}" for k in (*loss_names[:2], "eval_return_mean") if k in row})
             window_t, window_step = time.perf_counter(), step
         if step % config.checkpoint_every == 0 or step == end:
@@ -550,27 +549,6 @@ def train_offline(
     if export and export_fn is not None:
         export_fn(learner, run_dir / "policy.zip", task)
     return learner
-
-
-def _read_log(path: Path) -> list[dict[str, str]]:
-    if not path.exists():
-        return []
-    with open(path, newline="", encoding="utf-8") as f:
-        return list(csv.DictReader(f))
-
-
-def _write_log(path: Path, rows: list[Mapping[str, Any]], fields: Sequence[str]) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "w", newline="", encoding="utf-8") as f:
-        writer = csv.DictWriter(f, fieldnames=list(fields), extrasaction="ignore")
-        writer.writeheader()
-        writer.writerows(rows)
-    os.replace(tmp, path)
-
-
-def _append_log(path: Path, row: Mapping[str, Any], fields: Sequence[str]) -> None:
-    with open(path, "a", newline="", encoding="utf-8") as f:
-        csv.DictWriter(f, fieldnames=list(fields), extrasaction="ignore").writerow(row)
 
 
 def fold_normalizer(state: Mapping[str, torch.Tensor], mean: np.ndarray, std: np.ndarray,
@@ -607,11 +585,10 @@ def spaces_only_env(observation_space: Any, action_space: Any) -> Any:
 
 def save_sb3_atomic(model: Any, path: str | os.PathLike) -> Path:
     """``model.save`` under a temporary name, then renamed: a crash never leaves half a zip."""
+    import io
+
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    stem = path.with_suffix("") if path.suffix == ".zip" else path
-    final = stem.with_name(stem.name + ".zip")
-    tmp = stem.with_name(f".{stem.name}.tmp{os.getpid()}.zip")  # SB3 keeps an existing suffix
-    model.save(tmp)
-    os.replace(tmp, final)
-    return final
+    final = path if path.suffix == ".zip" else path.with_name(path.name + ".zip")
+    buffer = io.BytesIO()
+    model.save(buffer)  # SB3 writes a zip into any file object
+    return Path(atomic_write_bytes(final, buffer.getvalue()))

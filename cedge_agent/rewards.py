@@ -11,7 +11,6 @@ mapped back, so `predict` returns rewards in the datasets' own units.
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import hashlib
 import json
@@ -25,6 +24,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from cedge_agent.checkpoints import CsvLog
 from cedge_agent.validation import check_fields
 from odrl_envs.atomic import atomic_write
 
@@ -212,9 +212,8 @@ def train_reward_model(
             optimizer.load_state_dict(state["optimizer"])
             generator.set_state(state["generator"])
             start = int(state["step"])
-        if start == 0:
-            with open(run / "reward_log.csv", "w", newline="") as f:
-                csv.writer(f).writerow(["step", "train_mse", "holdout_r2"])
+        # rows after the checkpoint (a killed run's) are dropped, so the log never holds two histories
+        log = CsvLog(str(run / "reward_log.csv"), ["step", "train_mse", "holdout_r2"], resume_step=start)
 
     def holdout_r2() -> float:
         if len(hold) == 0:
@@ -237,16 +236,14 @@ def train_reward_model(
         bar.update(1)
         if run is not None and (step % config.log_every == 0 or step == config.steps):
             r2 = holdout_r2()
-            with open(run / "reward_log.csv", "a", newline="") as f:
-                csv.writer(f).writerow([step, running / count, r2])
+            log.write(step=step, train_mse=running / count, holdout_r2=r2)
             bar.set_postfix(mse=f"{running / count:.3g}", r2=f"{r2:.3f}")
             running, count = 0.0, 0
         if run is not None and (step % config.checkpoint_every == 0 or step == config.steps):
-            tmp = ckpt.with_name(f".{ckpt.name}.tmp{os.getpid()}")
-            torch.save({"config": json.dumps(dataclasses.asdict(config)), "n": n, "data_sha256": data_sha, "step": step,
-                        "model": model.state_dict(), "optimizer": optimizer.state_dict(),
-                        "generator": generator.get_state()}, tmp)
-            os.replace(tmp, ckpt)
+            state = {"config": json.dumps(dataclasses.asdict(config)), "n": n, "data_sha256": data_sha, "step": step,
+                     "model": model.state_dict(), "optimizer": optimizer.state_dict(),
+                     "generator": generator.get_state()}
+            atomic_write(ckpt, lambda tmp: torch.save(state, tmp))
     bar.close()
     model.eval()
     model.metrics = {"holdout_r2": holdout_r2(), "n_train": int(len(train)), "n_holdout": int(len(hold))}

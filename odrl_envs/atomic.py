@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import tempfile
 from collections.abc import Callable
 from typing import Any
 
@@ -14,7 +15,9 @@ def atomic_write(path: str | os.PathLike, write: Callable[[str], None]) -> str:
     path = os.fspath(path)
     directory = os.path.dirname(os.path.abspath(path))
     os.makedirs(directory, exist_ok=True)
-    tmp = os.path.join(directory, f".{os.path.basename(path)}.{os.getpid()}.tmp")
+    # a unique name per call: concurrent writers of one path (threads or processes) never share it
+    fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=".tmp", dir=directory)
+    os.close(fd)
     try:
         write(tmp)
         with open(tmp, "rb") as f:  # the data reach the disk before the name does
@@ -30,6 +33,14 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> str:
     def write(tmp: str) -> None:
         with open(tmp, "w", encoding="utf-8") as f:
             f.write(text)
+
+    return atomic_write(path, write)
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> str:
+    def write(tmp: str) -> None:
+        with open(tmp, "wb") as f:
+            f.write(data)
 
     return atomic_write(path, write)
 

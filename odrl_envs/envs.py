@@ -26,6 +26,7 @@ from typing import Any, Mapping
 import gymnasium
 import numpy as np
 
+from odrl_envs.atomic import atomic_write_text
 from odrl_envs.shifts import ASSETS_DIR, base_xml_path, shifted_xml, xml_digest
 from odrl_envs.tasks import (
     ROBOTS,
@@ -78,20 +79,6 @@ def cache_dir() -> str:
         return os.path.join(tempfile.gettempdir(), f"odrl_envs-{os.getuid()}", "xml")
 
 
-def _write_atomic(path: str, text: str) -> None:
-    directory = os.path.dirname(path)
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".xml", dir=directory)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 _PATHS: dict[tuple[str, str], str] = {}
 
 
@@ -114,7 +101,7 @@ def xml_file_for(robot: str, shift: Shift) -> str:
     path = os.path.join(directory, name)
     if not os.path.exists(path):
         try:
-            _write_atomic(path, text)
+            atomic_write_text(path, text)
         except OSError as exc:  # a read-only or full cache: a private temporary one still works
             fallback = os.path.join(tempfile.gettempdir(), f"odrl_envs-{os.getuid()}", "xml")
             if os.path.abspath(directory) == fallback:
@@ -124,7 +111,7 @@ def xml_file_for(robot: str, shift: Shift) -> str:
                           "(set ODRL_ENVS_CACHE to choose another)", stacklevel=2)
             path = os.path.join(fallback, name)
             if not os.path.exists(path):
-                _write_atomic(path, text)
+                atomic_write_text(path, text)
     _PATHS[key] = path
     return path
 

@@ -185,7 +185,7 @@ def test_killed_writer_leaves_no_file_that_loads(tmp_path, crash_in):
         f"""
         import os, h5py, numpy as np
         from odrl_envs.datasets import write_dataset
-        from odrl_envs.datasets.hdf5io import os as hos
+        from odrl_envs.atomic import os as hos
         calls = [0]
         original = h5py.Group.create_dataset
         def crash_create(self, *a, **k):
@@ -211,7 +211,7 @@ def test_killed_writer_leaves_no_file_that_loads(tmp_path, crash_in):
     leftovers = list(tmp_path.iterdir())
     assert len(leftovers) == 1
     # The temp name is hidden and does not end in .hdf5, so nothing looking for datasets takes it.
-    assert leftovers[0].name.startswith(".d.hdf5.") and leftovers[0].name.endswith(".partial")
+    assert leftovers[0].name.startswith(".d.hdf5.") and leftovers[0].name.endswith(".tmp")
     if crash_in == "create_dataset":
         with pytest.raises(DatasetError):
             read_dataset(str(leftovers[0]))

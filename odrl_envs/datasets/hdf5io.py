@@ -41,6 +41,7 @@ from typing import Any
 import h5py
 import numpy as np
 
+from odrl_envs.atomic import atomic_write
 from odrl_envs.datasets.episodes import episode_bounds
 
 FORMAT_VERSION = 1
@@ -274,40 +275,24 @@ def read_attrs(attrs) -> dict[str, Any]:
 # write / read
 
 
-def temp_path(path: str) -> str:
-    """The name a file is written under before it is renamed to ``path``.
-
-    It does not end in ``.hdf5``, so nothing that looks for datasets picks up a half file.
-    """
-    head, tail = os.path.split(os.path.abspath(path))
-    return os.path.join(head, f".{tail}.{os.getpid()}.partial")
-
-
 def write_dataset(path: str, data: Mapping[str, Any], metadata: Mapping[str, Any], compression: str | None = None) -> dict[str, Any]:
     """Validate ``data`` and write it with ``metadata`` to ``path`` atomically.
 
-    The file is written under :func:`temp_path`, flushed to disk and renamed, so ``path`` either
-    does not exist or holds a complete file. ``metadata`` must hold ``task`` and ``kind``; the
+    The file is written by :func:`odrl_envs.atomic.atomic_write` (a hidden ``.tmp`` name, flushed
+    to disk, renamed), so ``path`` either does not exist or holds a complete file. ``metadata`` must hold ``task`` and ``kind``; the
     widths are checked against the task. Returns the metadata as written.
     """
     task = metadata.get("task")
     arrays = validate_arrays(data, task=task, source=str(path))
     meta = complete_metadata(arrays, metadata)
     meta["content_sha256"] = content_sha256(arrays)
-    os.makedirs(os.path.dirname(os.path.abspath(path)) or ".", exist_ok=True)
-    tmp = temp_path(path)
-    try:
+    def write(tmp: str) -> None:
         with h5py.File(tmp, "w") as f:
             for key in ARRAY_KEYS:
                 f.create_dataset(key, data=arrays[key], compression=compression)
             _write_attrs(f.attrs, meta)
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+
+    atomic_write(path, write)
     return meta
 
 
