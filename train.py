@@ -33,6 +33,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
     p.add_argument("--run-dir", default=None, help="default runs/TASK/METHOD-PRESET-seedN")
     p.add_argument("--prior-cache", default=os.path.join("runs", "priors"), help="shared per-robot priors")
+    p.add_argument("--config", default=None, metavar="FILE.json|FILE.toml",
+                   help="config values over the preset (any subset; --print-config writes a full one); --set applies on top")
     p.add_argument("--set", nargs="*", default=[], metavar="SECTION.FIELD=VALUE", help="config overrides")
     p.add_argument("--no-eval", action="store_true", help="stop after training (evaluate later with evaluate.py)")
     p.add_argument("--threads", type=cli_int(1, 512), default=1,
@@ -52,7 +54,7 @@ def run_one(args, method: str) -> dict:
     from odrl_envs.tasks import resolve_task_id
 
     spec = RunSpec(**{**spec.__dict__, "task": resolve_task_id(spec.task)})
-    config = resolve_config(spec, args.set)
+    config = resolve_config(spec, args.set, args.config)
     if args.print_config:
         print(json.dumps(config.to_dict(), indent=1))
         return {}

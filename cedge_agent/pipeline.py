@@ -215,6 +215,53 @@ def _coerce(value: str, annotation: Any, current: Any) -> Any:
     return type(current)(value)
 
 
+def load_config_file(path: str) -> dict:
+    """A config file's content: JSON (e.g. the output of ``--print-config``) or TOML, as a nested
+    dict of sections and fields."""
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"--config {path}: no such file")
+    if path.endswith(".toml"):
+        import tomllib
+
+        try:
+            with open(path, "rb") as f:
+                return tomllib.load(f)
+        except tomllib.TOMLDecodeError as exc:
+            raise ValueError(f"--config {path}: not valid TOML ({exc})") from None
+    from cedge_agent.checkpoints import load_json
+
+    data = load_json(path)
+    if not isinstance(data, dict):
+        raise ValueError(f"--config {path}: the file must hold an object of config sections")
+    return data
+
+
+def apply_config_dict(config: Any, values: dict, where: str, prefix: str = "") -> Any:
+    """Overlay a nested dict of values on a config (any subset of its fields); an unknown field is
+    refused with its dotted path, a bad value by the field's own check."""
+    names = {f.name: f for f in dataclasses.fields(config)}
+    changes = {}
+    for key, value in values.items():
+        path = f"{prefix}{key}"
+        if key not in names:
+            raise ValueError(f"{where}: unknown field {path!r}; {type(config).__name__} has {', '.join(names)}")
+        current = getattr(config, key)
+        if dataclasses.is_dataclass(current):
+            if not isinstance(value, dict):
+                raise ValueError(f"{where}: {path!r} is a section; give it a table/object of fields")
+            changes[key] = apply_config_dict(current, value, where, f"{path}.")
+        elif isinstance(current, tuple) and isinstance(value, list):
+            changes[key] = tuple(value)
+        elif isinstance(current, float) and isinstance(value, int) and not isinstance(value, bool):
+            changes[key] = float(value)
+        else:
+            changes[key] = value
+    try:
+        return dataclasses.replace(config, **changes)
+    except (ValueError, TypeError) as exc:
+        raise ValueError(f"{where}: {exc}") from None
+
+
 def apply_overrides(config: Any, overrides: list[str]) -> Any:
     """Apply `section.field=value` strings (nested with dots), e.g. `cedge.prior.steps=2000`."""
     for item in overrides:
@@ -296,8 +343,8 @@ class RunSpec:
         return os.path.join(root, self.task, f"{name}-{self.preset}-seed{self.seed}")
 
 
-def resolve_config(spec: RunSpec, overrides: list[str] | None = None) -> PipelineConfig:
-    """Preset, then the method's guidance choice, then the user's overrides."""
+def resolve_config(spec: RunSpec, overrides: list[str] | None = None, config_file: str | None = None) -> PipelineConfig:
+    """Preset, then the method's guidance choice, then a config file's values, then the user's overrides."""
     config = preset_config(spec.preset, spec.task, spec.seed)
     g = config.cedge.guidance
     if spec.method == "diffuser":
@@ -307,6 +354,8 @@ def resolve_config(spec: RunSpec, overrides: list[str] | None = None) -> Pipelin
         g = dataclasses.replace(g, use_domain=ablation.use_domain, use_return=ablation.use_return,
                                 use_policy=ablation.use_policy)
     config = dataclasses.replace(config, cedge=dataclasses.replace(config.cedge, guidance=g))
+    if config_file:
+        config = apply_config_dict(config, load_config_file(config_file), f"--config {config_file}")
     config = apply_overrides(config, overrides or [])
     check_task_config(config, spec.task)
     return config

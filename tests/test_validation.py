@@ -192,3 +192,25 @@ def test_offline_learners_refuse_empty_and_non_finite_observations():
         with pytest.raises(ValueError, match="NaN/inf"):
             learner.predict(np.array([1.0, np.inf, 0.0]))
         assert np.isfinite(learner.predict(np.full(3, 1e30, np.float32))[0]).all()
+
+
+def test_config_files_round_trip_overlay_the_preset_and_refuse_unknown_fields(tmp_path, capsys):
+    base = ["--task", "HalfCheetah-gravity-0.5", "--method", "cedge-planner", "--print-config"]
+    assert train.main([*base, "--preset", "cpu"]) == 0
+    printed = capsys.readouterr().out
+    (tmp_path / "cpu.json").write_text(printed)
+    # the cpu config printed, then read on top of another preset, is the cpu config again
+    assert train.main([*base, "--preset", "smoke", "--config", str(tmp_path / "cpu.json")]) == 0
+    assert json.loads(capsys.readouterr().out) == json.loads(printed)
+    (tmp_path / "c.toml").write_text("[cedge.prior]\nsteps = 1234\ndim_mults = [1, 2, 2]\n[eval]\nepisodes = 3\n")
+    assert train.main([*base, "--preset", "smoke", "--config", str(tmp_path / "c.toml"),
+                       "--set", "eval.episodes=4"]) == 0
+    cfg = json.loads(capsys.readouterr().out)
+    assert cfg["cedge"]["prior"]["steps"] == 1234 and cfg["cedge"]["prior"]["dim_mults"] == [1, 2, 2]
+    assert cfg["eval"]["episodes"] == 4  # --set applies on top of the file
+    (tmp_path / "bad.toml").write_text("[iql]\nfoo = 1\n")
+    assert train.main([*base, "--config", str(tmp_path / "bad.toml")]) == 2
+    assert "unknown field 'iql.foo'" in capsys.readouterr().err
+    (tmp_path / "range.json").write_text('{"cedge": {"guidance": {"n_candidates": 100000000}}}')
+    assert train.main([*base, "--config", str(tmp_path / "range.json")]) == 2
+    assert "n_candidates must be in" in capsys.readouterr().err
