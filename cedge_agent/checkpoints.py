@@ -134,14 +134,17 @@ def hash_arrays(data: Mapping[str, np.ndarray]) -> str:
 
 
 class CsvLog:
-    """Append-only CSV training log that survives resumption.
+    """Append-only CSV training log that survives resumption, mirrored to TensorBoard.
 
     On resume, rows with ``step`` beyond the checkpoint's step (written after the last checkpoint of
-    a crashed run) are dropped so the log never holds two histories.
+    a crashed run) are dropped so the log never holds two histories. When ``tag`` is given and
+    ``torch.utils.tensorboard`` is importable (``pip install tensorboard``), every numeric value
+    also goes to TensorBoard as ``{tag}/{field}`` in a ``tb/`` folder beside the CSV (events after
+    the resume step purged); the CSV stays the canonical record.
     """
 
-    def __init__(self, path: str, fields: list[str], resume_step: int = 0) -> None:
-        self.path, self.fields = path, list(fields)
+    def __init__(self, path: str, fields: list[str], resume_step: int = 0, tag: str | None = None) -> None:
+        self.path, self.fields, self.tag = path, list(fields), tag
         rows: list[str] = []
         if resume_step > 0 and os.path.isfile(path):
             with open(path, encoding="utf-8") as f:
@@ -149,7 +152,31 @@ class CsvLog:
             if lines and lines[0].split(",") == self.fields:
                 rows = [ln for ln in lines[1:] if ln and int(float(ln.split(",")[0])) <= resume_step]
         atomic_write_text(path, "\n".join([",".join(self.fields), *rows]) + "\n")
+        self._tb = None
+        if tag is not None:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+            except ImportError:  # tensorboard is an optional extra
+                SummaryWriter = None
+            if SummaryWriter is not None:
+                self._tb = SummaryWriter(os.path.join(os.path.dirname(os.path.abspath(path)), "tb"),
+                                         purge_step=resume_step + 1 if resume_step > 0 else None)
 
     def write(self, **values: Any) -> None:
         with open(self.path, "a", encoding="utf-8") as f:
             f.write(",".join(f"{values.get(k, '')}" for k in self.fields) + "\n")
+        if self._tb is not None and "step" in values:
+            step = int(float(values["step"]))
+            for k in self.fields[1:]:
+                try:
+                    v = float(values[k])
+                except (KeyError, TypeError, ValueError):
+                    continue
+                if np.isfinite(v):
+                    self._tb.add_scalar(f"{self.tag}/{k}", v, step)
+            self._tb.flush()
+
+    def close(self) -> None:
+        if self._tb is not None:
+            self._tb.close()
+            self._tb = None

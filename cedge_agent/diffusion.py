@@ -296,7 +296,7 @@ def train_prior(
         gen.set_state(st["gen"].cpu())
         start = int(st["step"])
     log = CsvLog(os.path.join(run_dir, "prior_train.csv"), ["step", "loss", "lr", "model_error", "a0_error_k1"],
-                 resume_step=start)
+                 resume_step=start, tag="prior")
     probe = None
     if pc.model_error_every > 0:
         from cedge_agent.prior_quality import PriorProbe, source_task
@@ -337,6 +337,7 @@ def train_prior(
             save_training_state(ckpt_path, {"ident": ident, "step": done, "model": prior.state_dict(),
                                             "ema": ema.state_dict(), "opt": opt.state_dict(),
                                             "sched": sched.state_dict(), "gen": gen.get_state()})
+    log.close()
     ema.steps_trained = total
     ema.save(os.path.join(run_dir, "prior"))
     return ema.eval()

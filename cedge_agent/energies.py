@@ -265,7 +265,7 @@ def train_energies(
         gen.set_state(st["gen"].cpu())
         start = int(st["step"])
     fields = ["step", "domain_loss", "return_loss", "policy_nll"]
-    log = CsvLog(os.path.join(run_dir, "energies_train.csv"), fields, resume_step=start)
+    log = CsvLog(os.path.join(run_dir, "energies_train.csv"), fields, resume_step=start, tag="energies")
     es.train()
     acc = torch.zeros(3, device=device)
     n_acc = 0
@@ -298,6 +298,7 @@ def train_energies(
         if done % ec.ckpt_every == 0 or done == total:
             save_training_state(ckpt_path, {"ident": ident, "step": done, "model": es.state_dict(),
                                             "opt": opt.state_dict(), "gen": gen.get_state()})
+    log.close()
     es.steps_trained = total
     es.save(os.path.join(run_dir, "energies"))
     return es.eval()

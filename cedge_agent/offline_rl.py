@@ -500,7 +500,7 @@ def train_offline(
         learner = algo(obs_dim, act_dim, config, mean, std, action_low, action_high, device)
         atomic_write_json(run_dir / "config.json", meta, indent=2, sort_keys=True, default=str)
     # a fresh log, or on resume only the rows the checkpoint covers
-    log = CsvLog(str(log_path), list(fields), resume_step=learner.step)
+    log = CsvLog(str(log_path), list(fields), resume_step=learner.step, tag=name.lower())
 
     sampler = MixedSampler([learner.pack_transitions(d) for d in datasets], batch_sizes, config.seed)
     if sampler_state is not None:
@@ -542,6 +542,7 @@ def train_offline(
         if step % config.checkpoint_every == 0 or step == end:
             checkpoint()
     bar.close()
+    log.close()
     if learner.step < config.max_steps:
         return learner
 

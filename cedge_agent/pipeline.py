@@ -221,7 +221,10 @@ def load_config_file(path: str) -> dict:
     if not os.path.isfile(path):
         raise FileNotFoundError(f"--config {path}: no such file")
     if path.endswith(".toml"):
-        import tomllib
+        try:
+            import tomllib
+        except ImportError:  # Python 3.10
+            import tomli as tomllib
 
         try:
             with open(path, "rb") as f:

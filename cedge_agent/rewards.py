@@ -213,7 +213,8 @@ def train_reward_model(
             generator.set_state(state["generator"])
             start = int(state["step"])
         # rows after the checkpoint (a killed run's) are dropped, so the log never holds two histories
-        log = CsvLog(str(run / "reward_log.csv"), ["step", "train_mse", "holdout_r2"], resume_step=start)
+        log = CsvLog(str(run / "reward_log.csv"), ["step", "train_mse", "holdout_r2"], resume_step=start,
+                     tag="reward")
 
     def holdout_r2() -> float:
         if len(hold) == 0:
@@ -245,6 +246,8 @@ def train_reward_model(
                      "generator": generator.get_state()}
             atomic_write(ckpt, lambda tmp: torch.save(state, tmp))
     bar.close()
+    if run is not None:
+        log.close()
     model.eval()
     model.metrics = {"holdout_r2": holdout_r2(), "n_train": int(len(train)), "n_holdout": int(len(hold))}
     if run is not None:

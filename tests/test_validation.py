@@ -214,3 +214,23 @@ def test_config_files_round_trip_overlay_the_preset_and_refuse_unknown_fields(tm
     (tmp_path / "range.json").write_text('{"cedge": {"guidance": {"n_candidates": 100000000}}}')
     assert train.main([*base, "--config", str(tmp_path / "range.json")]) == 2
     assert "n_candidates must be in" in capsys.readouterr().err
+
+
+def test_training_scalars_are_mirrored_to_tensorboard(tmp_path):
+    pytest.importorskip("tensorboard")
+    import numpy as np
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from cedge_agent.iql import IQLConfig, train_iql
+    from test_iql import bandit
+
+    cfg = IQLConfig(hidden_dim=16, batch_size=32, max_steps=30, log_every=10, checkpoint_every=10, eval_every=0)
+    train_iql([bandit(200, 0)], tmp_path, cfg, progress=False, export=False, stop_at_step=20)
+    train_iql([bandit(200, 0)], tmp_path, cfg, progress=False, export=False)  # resumed: no duplicate steps
+    acc = EventAccumulator(str(tmp_path / "tb"))
+    acc.Reload()
+    assert {"iql/q_loss", "iql/v_loss", "iql/actor_loss"} <= set(acc.Tags()["scalars"])
+    events = acc.Scalars("iql/q_loss")
+    assert [e.step for e in events] == [10, 20, 30]
+    rows = list(np.genfromtxt(tmp_path / "log.csv", delimiter=",", names=True))
+    assert [float(e.value) for e in events] == pytest.approx([float(r["q_loss"]) for r in rows], rel=1e-6)

@@ -95,7 +95,8 @@ def train_classifiers(source: Mapping[str, np.ndarray], target: Mapping[str, np.
         opt.load_state_dict(st["opt"])
         gen.set_state(st["gen"].cpu())
         start = int(st["step"])
-    log = CsvLog(os.path.join(run_dir, "classifiers_train.csv"), ["step", "loss"], resume_step=start)
+    log = CsvLog(os.path.join(run_dir, "classifiers_train.csv"), ["step", "loss"], resume_step=start,
+                 tag="dara_classifiers")
     bs, acc, n = config.batch_size, torch.zeros((), device=device), 0
 
     def noisy(batch: tuple[torch.Tensor, ...], idx: torch.Tensor) -> tuple[torch.Tensor, ...]:
@@ -122,6 +123,7 @@ def train_classifiers(source: Mapping[str, np.ndarray], target: Mapping[str, np.
         if done % config.ckpt_every == 0 or done == config.steps:
             save_training_state(ckpt, {"ident": ident, "step": done, "model": clf.state_dict(), "opt": opt.state_dict(),
                                        "gen": gen.get_state()})
+    log.close()
     save_tensors(os.path.join(run_dir, CLASSIFIER_TENSORS), clf.state_dict())
     save_json(os.path.join(run_dir, CLASSIFIER_JSON), {"kind": "dara-classifiers", "config": dataclasses.asdict(config),
                                                        "obs_dim": obs_dim, "act_dim": act_dim, "data": data_hash})
