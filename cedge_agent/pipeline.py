@@ -138,12 +138,12 @@ def preset_config(preset: str, task: str, seed: int = 0) -> PipelineConfig:
             cedge=cedge,
             reward=RewardConfig(steps=5_000, log_every=500, checkpoint_every=2_500, seed=seed),
             synthetic=SyntheticConfig(budget_transitions=200_000, seed=seed),
-            iql=dataclasses.replace(IQLConfig(), max_steps=30_000, seed=seed, **_iql_intervals(30_000)),
-            td3bc=TD3BCConfig(max_steps=30_000, seed=seed, **_iql_intervals(30_000)),
+            iql=dataclasses.replace(IQLConfig(), max_steps=30_000, seed=seed, **_iql_intervals(30_000, 6)),
+            td3bc=TD3BCConfig(max_steps=30_000, seed=seed, **_iql_intervals(30_000, 6)),
             dara=DARAConfig(steps=5_000, ckpt_every=1_000, seed=seed),
             # a tenth of ODRL's budget, its share of VAE pre-training kept (1/5)
             bosa=BOSAConfig(max_steps=50_000, vae_steps=10_000, matmul_dtype="bfloat16", seed=seed,
-                            **_iql_intervals(50_000)),
+                            **_iql_intervals(50_000, 5)),
             eval=EvalConfig(episodes=10, n_envs=5, planner_episodes=5),
         )
     if preset == "quickstart":
@@ -184,9 +184,11 @@ def preset_config(preset: str, task: str, seed: int = 0) -> PipelineConfig:
     )
 
 
-def _iql_intervals(max_steps: int) -> dict:
-    """Log and checkpoint intervals that fit a step budget; the pipeline evaluates at the end itself."""
-    return {"log_every": max(1, max_steps // 20), "checkpoint_every": max(1, max_steps // 4), "eval_every": 0}
+def _iql_intervals(max_steps: int, evaluations: int = 0) -> dict:
+    """Log and checkpoint intervals that fit a step budget, and ``evaluations`` evaluations of 3
+    episodes during training (a learning curve; the pipeline's own evaluation comes at the end)."""
+    return {"log_every": max(1, max_steps // 20), "checkpoint_every": max(1, max_steps // 4),
+            "eval_every": max_steps // evaluations if evaluations else 0, "eval_episodes": 3}
 
 
 def _coerce(value: str, annotation: Any, current: Any) -> Any:

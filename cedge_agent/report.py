@@ -160,6 +160,45 @@ def plot_prior_curves(curves: dict[str, list[dict[str, float]]], path: str) -> s
     return path
 
 
+def learning_curves(runs_dir: str) -> dict[str, list[tuple[float, float]]]:
+    """Evaluations during training of the offline learners below ``runs_dir`` (their ``log.csv``
+    rows with an ``eval_normalized_score``): 'task / run / learner' -> [(step, score), ...]."""
+    import csv
+
+    out = {}
+    for root, _, files in sorted(os.walk(runs_dir)):
+        if "log.csv" not in files:
+            continue
+        try:
+            with open(os.path.join(root, "log.csv"), encoding="utf-8") as f:
+                rows = [(float(r["step"]), float(r["eval_normalized_score"])) for r in csv.DictReader(f)
+                        if r.get("eval_normalized_score")]
+        except (OSError, ValueError, KeyError) as exc:
+            print(f"report: skipping {os.path.join(root, 'log.csv')}: {exc!r}", file=sys.stderr)
+            continue
+        if rows:
+            out[os.path.relpath(root, runs_dir)] = rows
+    return out
+
+
+def plot_learning_curves(curves: dict[str, list[tuple[float, float]]], path: str) -> str:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for name, rows in curves.items():
+        ax.plot([r[0] for r in rows], [r[1] for r in rows], marker="o", markersize=3, label=name)
+    ax.set_xlabel("training step")
+    ax.set_ylabel("normalized score during training")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
+    plt.close(fig)
+    return path
+
+
 def _prior_table(curves: dict[str, list[dict[str, float]]]) -> str:
     lines = ["| prior | steps | loss | model error | a0 error (k = 1) |", "|---|---|---|---|---|"]
     for name, rows in curves.items():
@@ -233,6 +272,11 @@ def build_report(runs_dir: str, out_dir: str | None = None) -> tuple[str, str]:
         curve_png = plot_prior_curves(curves, os.path.join(out_dir, "prior_model_error.png"))
         parts += ["", "## Priors: model error during training", "", _prior_table(curves), "",
                   f"![prior model error]({os.path.basename(curve_png)})"]
+    learning = learning_curves(runs_dir)
+    if learning:
+        learning_png = plot_learning_curves(learning, os.path.join(out_dir, "learning_curves.png"))
+        parts += ["", "## Learning curves (evaluations during training)", "",
+                  f"![learning curves]({os.path.basename(learning_png)})"]
     parts += ["", f"![scores]({os.path.basename(png)})", ""]
     md_path = atomic_write_text(os.path.join(out_dir, "report.md"), "\n".join(parts))
     return md_path, png

@@ -115,3 +115,16 @@ def test_report_tables_and_plots_the_priors_model_error_curves(tmp_path):
     text = open(md).read()
     assert "| HalfCheetah-source-abc | 200 | 0.2000 | 0.700 | 0.0100 |" in text
     assert os.path.getsize(tmp_path / "prior_model_error.png") > 1000
+
+
+def test_report_plots_learning_curves_from_training_logs(tmp_path):
+    from cedge_agent.report import build_report, learning_curves
+
+    run = _fake_run(str(tmp_path), "iql-run", "HalfCheetah-gravity-0.5", "iql[source+target]", [[40.0]])
+    os.makedirs(os.path.join(run, "iql"))
+    with open(os.path.join(run, "iql", "log.csv"), "w") as f:
+        f.write("step,q_loss,eval_normalized_score\n100,1.0,\n200,0.5,12.5\n300,0.4,\n400,0.3,30.0\n")
+    assert learning_curves(str(tmp_path)) == {os.path.join("iql-run", "iql"): [(200.0, 12.5), (400.0, 30.0)]}
+    md, _ = build_report(str(tmp_path), str(tmp_path / "out"))
+    assert "learning_curves.png" in open(md).read()
+    assert os.path.getsize(tmp_path / "out" / "learning_curves.png") > 1000
