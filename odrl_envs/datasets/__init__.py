@@ -35,6 +35,9 @@ _LAZY = {
     "rollout": "odrl_envs.datasets.collection",
     "BatchedActor": "odrl_envs.datasets.collection",
     "DEFAULT_FINETUNE_STEPS": "odrl_envs.datasets.collection",
+    "to_minari": "odrl_envs.datasets.minari_io",
+    "from_minari": "odrl_envs.datasets.minari_io",
+    "minari_id": "odrl_envs.datasets.minari_io",
 }
 
 __all__ = [

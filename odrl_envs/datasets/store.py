@@ -101,7 +101,8 @@ def load(
     """A validated dataset for ``task``.
 
     * ``path`` given: that file (this package's format, a D4RL ``*-medium-v2.hdf5`` or an ODRL
-      ``{env}_{level}_{quality}.hdf5``), validated against the task; nothing is built.
+      ``{env}_{level}_{quality}.hdf5``) or a local Minari dataset ``minari://ID``, validated
+      against the task; nothing is built.
     * otherwise the store's file for (task, kind, n_transitions, seed, finetune_steps) under
       ``root`` (default :func:`data_dir`). When absent and ``build`` is true it is collected
       (a message and a progress bar), written atomically and returned; ``build=False`` raises
@@ -117,6 +118,10 @@ def load(
     from odrl_envs.datasets.collection import DEFAULT_FINETUNE_STEPS
 
     name = _canonical(task, kind)
+    if path is not None and os.fspath(path).startswith("minari://"):
+        from odrl_envs.datasets.minari_io import from_minari
+
+        return from_minari(os.fspath(path), task=name)
     if path is not None:
         from odrl_envs.datasets.readers import read_any
 
