@@ -33,6 +33,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
     p.add_argument("--run-dir", default=None, help="default runs/TASK/METHOD-PRESET-seedN")
     p.add_argument("--prior-cache", default=os.path.join("runs", "priors"), help="shared per-robot priors")
+    p.add_argument("--source-data", default=None, metavar="PATH",
+                   help="your own source dataset: a D4RL, ODRL or odrl_envs hdf5 file, or minari://ID")
+    p.add_argument("--target-data", default=None, metavar="PATH", help="your own target dataset (as --source-data)")
     p.add_argument("--config", default=None, metavar="FILE.json|FILE.toml",
                    help="config values over the preset (any subset; --print-config writes a full one); --set applies on top")
     p.add_argument("--set", nargs="*", default=[], metavar="SECTION.FIELD=VALUE", help="config overrides")
@@ -54,7 +57,9 @@ def run_one(args, method: str) -> dict:
     from odrl_envs.tasks import resolve_task_id
 
     spec = RunSpec(**{**spec.__dict__, "task": resolve_task_id(spec.task)})
-    config = resolve_config(spec, args.set, args.config)
+    data_sets = [f"data.{k}_path={os.path.abspath(v) if not v.startswith('minari://') else v}"
+                 for k, v in (("source", args.source_data), ("target", args.target_data)) if v]
+    config = resolve_config(spec, [*data_sets, *args.set], args.config)
     if args.print_config:
         print(json.dumps(config.to_dict(), indent=1))
         return {}

@@ -54,11 +54,19 @@ class DataConfig:
     target_transitions: int = 5_000
     target_finetune_steps: int = 15_000
     seed: int = 0  # the datasets are the benchmark's: one fixed seed, whatever the run's seed
+    # the user's own files (D4RL, ODRL, Minari "minari://ID" or this package's hdf5) instead of the
+    # store's; validated against the task, recorded with their content hash
+    source_path: str | None = None
+    target_path: str | None = None
 
     def __post_init__(self) -> None:
         n = integer(1, 100_000_000)
         check_fields(self, {"source_transitions": n, "target_transitions": n,
                             "target_finetune_steps": integer(0, 100_000_000), "seed": SEED})
+        for name in ("source_path", "target_path"):
+            v = getattr(self, name)
+            if v is not None and (not isinstance(v, str) or not v):
+                raise ValueError(f"DataConfig: {name} must be a file path or minari://ID, got {v!r}")
 
 
 @dataclass(frozen=True)
@@ -398,11 +406,18 @@ def seed_everything(seed: int) -> None:
 def _load_datasets(spec: RunSpec, config: PipelineConfig) -> tuple[Any, Any]:
     from odrl_envs import datasets
 
+    from odrl_envs.datasets.hdf5io import content_sha256
+
     dc = config.data
-    source = datasets.load(spec.task, kind="source", n_transitions=dc.source_transitions, seed=dc.seed)
-    target = datasets.load(
-        spec.task, kind="target", n_transitions=dc.target_transitions, seed=dc.seed, finetune_steps=dc.target_finetune_steps
-    )
+    source = datasets.load(spec.task, kind="source", n_transitions=dc.source_transitions, seed=dc.seed,
+                           path=dc.source_path)
+    target = datasets.load(spec.task, kind="target", n_transitions=dc.target_transitions, seed=dc.seed,
+                           finetune_steps=dc.target_finetune_steps, path=dc.target_path)
+    for ds, path in ((source, dc.source_path), (target, dc.target_path)):
+        if not ds.metadata.get("content_sha256"):  # a D4RL/ODRL file: hash its arrays as read
+            ds.metadata["content_sha256"] = content_sha256(dict(ds))
+        if path is not None:
+            ds.metadata["path"] = path
     return source, target
 
 
@@ -473,6 +488,7 @@ class Pipeline:
             md = ds.metadata
             out[name] = {
                 "n_transitions": int(ds["observations"].shape[0]),
+                "file": md.get("path"),
                 "content_sha256": md.get("content_sha256"),
                 "return_mean": md.get("return_mean"),
                 "normalized_score": md.get("normalized_score"),

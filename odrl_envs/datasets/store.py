@@ -150,6 +150,21 @@ def load(
 
     check_writable_dir(os.path.dirname(file), "the data directory",
                        "set ODRL_DATA_DIR to a writable directory (collecting would be lost on the first write)")
+    import fcntl
+
+    # two processes that need the same missing dataset build it once: the second waits, then reads it
+    with open(f"{file}.lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            if os.path.exists(file):
+                return load(task, kind, n_transitions=n, seed=seed, finetune_steps=ft, build=False, root=root)
+            return _build(name, kind, n, seed, ft, file, policy_dir, progress)
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+
+
+def _build(name: str, kind: str, n: int, seed: int, ft: int | None, file: str, policy_dir: str | None,
+           progress: bool) -> Dataset:
     print(f"odrl_envs: building the {kind} dataset of {name} ({n} transitions, seed {seed}) -> {file}", file=sys.stderr)
     if kind == "source":
         from odrl_envs.datasets.collection import DEFAULT_SOURCE_ENVS, collect_source

@@ -1,0 +1,71 @@
+"""train.py --source-data / --target-data: the user's own D4RL and ODRL files, validated against the
+task, recorded with their content hash; a file of another robot is refused; a missing store dataset
+is built once when two processes need it."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import h5py
+import numpy as np
+
+import train
+from odrl_envs.datasets import odrl_filename
+from test_cedge_helpers import rollout_dataset
+
+
+def _write_layout(path, data, with_next=True, with_timeouts=True):
+    with h5py.File(path, "w") as f:
+        for k in ("observations", "actions", "rewards", "terminals"):
+            f[k] = data[k]
+        if with_next:
+            f["next_observations"] = data["next_observations"]
+        if with_timeouts:
+            f["timeouts"] = data["timeouts"]
+
+
+def test_train_py_on_a_d4rl_file_and_an_odrl_file(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("ODRL_DATA_DIR", str(tmp_path / "store"))
+    src = rollout_dataset("HalfCheetah-source", n_episodes=4, ep_len=50, seed=0)
+    trg = rollout_dataset("HalfCheetah-gravity-0.5", n_episodes=3, ep_len=50, seed=1)
+    d4rl = tmp_path / "halfcheetah-medium-v2.hdf5"
+    odrl = tmp_path / odrl_filename("HalfCheetah-gravity-0.5", "medium")
+    _write_layout(d4rl, src)
+    _write_layout(odrl, trg, with_next=False, with_timeouts=False)
+    run = tmp_path / "run"
+    argv = ["--task", "HalfCheetah-gravity-0.5", "--method", "iql", "--preset", "smoke", "--run-dir", str(run),
+            "--prior-cache", str(tmp_path / "priors"), "--source-data", str(d4rl), "--target-data", str(odrl)]
+    assert train.main(argv) == 0
+    record = json.load(open(run / "run.json"))
+    data = record["stages"]["data"]["outputs"]
+    assert data["source"]["file"] == str(d4rl) and data["source"]["n_transitions"] == 200
+    assert data["target"]["file"] == str(odrl) and len(data["target"]["content_sha256"]) == 64
+    assert record["config"]["data"]["source_path"] == str(d4rl)
+    assert not (tmp_path / "store").exists() or not any((tmp_path / "store").rglob("*.hdf5"))  # nothing built
+    # a D4RL file of another robot (same 17 / 6 sizes as Walker2d would not be enough: Hopper is 11 / 3)
+    hopper = tmp_path / "hopper-medium-v2.hdf5"
+    _write_layout(hopper, rollout_dataset("Hopper-source", n_episodes=2, ep_len=20, seed=0))
+    argv2 = [a if a != str(d4rl) else str(hopper) for a in argv]
+    argv2[argv2.index("--run-dir") + 1] = str(tmp_path / "run2")
+    assert train.main(argv2) == 2
+    assert "a D4RL file of Hopper (by its name), not of HalfCheetah-source" in capsys.readouterr().err
+
+
+def test_two_processes_needing_one_missing_dataset_build_it_once(tmp_path):
+    script = (
+        "import sys\n"
+        "from odrl_envs import datasets\n"
+        "ds = datasets.load('Hopper-gravity-0.5', kind='target', n_transitions=200, finetune_steps=0, progress=False)\n"
+        "print(ds.metadata['content_sha256'])\n"
+    )
+    env = {**os.environ, "ODRL_DATA_DIR": str(tmp_path)}
+    procs = [subprocess.Popen([sys.executable, "-c", script], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True) for _ in range(2)]
+    outs = [p.communicate(timeout=300) for p in procs]
+    assert all(p.returncode == 0 for p in procs), [o[1][-500:] for o in outs]
+    assert outs[0][0].strip() == outs[1][0].strip()
+    assert sum("building the target dataset" in err for _, err in outs) == 1
+    assert len(list(tmp_path.rglob("*.hdf5"))) == 1
