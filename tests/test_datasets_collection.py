@@ -52,6 +52,9 @@ def test_source_collection_end_to_end(source_2000, policy_dir, tmp_path):
     for e in episodes:
         np.testing.assert_array_equal(e["next_observations"][:-1], e["observations"][1:])
     meta = ds.metadata
+    import mujoco
+
+    assert meta["software"]["mujoco"] == mujoco.__version__ and set(meta["software"]) >= {"gymnasium", "numpy", "torch"}
     returns = [e["rewards"].astype(np.float64).sum() for e in episodes]
     assert meta["return_mean"] == pytest.approx(np.mean(returns), rel=1e-5)
     assert meta["normalized_score"] == pytest.approx(normalized_score("HalfCheetah-source", np.mean(returns)), rel=1e-5)
@@ -217,6 +220,7 @@ def test_cli_source_prints_what_it_wrote_and_refuses_to_overwrite(policy_dir, tm
     assert collect.main(argv) == 2  # one line, nothing overwritten
     assert "--overwrite" in capsys.readouterr().err
     assert read_dataset(out).metadata["content_sha256"] == ds.metadata["content_sha256"]
+    assert read_dataset(out).metadata["software"] == ds.metadata["software"]  # provenance survives the file
 
 
 def test_killing_the_parent_ends_its_collection_workers(tmp_path):

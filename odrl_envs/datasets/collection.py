@@ -400,6 +400,18 @@ def _policy_identity(info: dict, policy_dir: str) -> dict[str, Any]:
     }
 
 
+def software_versions() -> dict[str, str]:
+    """The versions that made a dataset: the simulator first (another MuJoCo can step differently)."""
+    import platform
+
+    import mujoco
+
+    import odrl_envs
+
+    return {"mujoco": mujoco.__version__, "gymnasium": gymnasium.__version__, "numpy": np.__version__,
+            "torch": torch.__version__, "odrl_envs": odrl_envs.__version__, "python": platform.python_version()}
+
+
 def _resolve_policy_dir(robot: str, policy_dir: str | None) -> str:
     from odrl_envs.datasets.behaviour import POLICY_DIR
 
@@ -443,6 +455,7 @@ def collect_source(
         "actions_sampled": "stochastic (squashed Gaussian)",
         "quality": _quality(info),
         "collect_wall_s": stats["wall_s"],
+        "software": software_versions(),
         **_return_metadata(task, arrays, stats),
     }
     return Dataset(arrays, meta)
@@ -552,6 +565,7 @@ def collect_target(
             "normalized_score": returns_meta["normalized_score"],
         },
         "collect_wall_s": stats["wall_s"],
+        "software": software_versions(),
         **returns_meta,
     }
     return Dataset(arrays, meta)
