@@ -36,6 +36,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--source-data", default=None, metavar="PATH",
                    help="your own source dataset: a D4RL, ODRL or odrl_envs hdf5 file, or minari://ID")
     p.add_argument("--target-data", default=None, metavar="PATH", help="your own target dataset (as --source-data)")
+    p.add_argument("--target-quality", default=None, choices=["random", "medium", "expert"],
+                   help="ODRL's target data quality (default medium, as in the paper)")
     p.add_argument("--config", default=None, metavar="FILE.json|FILE.toml",
                    help="config values over the preset (any subset; --print-config writes a full one); --set applies on top")
     p.add_argument("--set", nargs="*", default=[], metavar="SECTION.FIELD=VALUE", help="config overrides")
@@ -59,6 +61,8 @@ def run_one(args, method: str) -> dict:
     spec = RunSpec(**{**spec.__dict__, "task": resolve_task_id(spec.task)})
     data_sets = [f"data.{k}_path={os.path.abspath(v) if not v.startswith('minari://') else v}"
                  for k, v in (("source", args.source_data), ("target", args.target_data)) if v]
+    if args.target_quality:
+        data_sets.append(f"data.target_quality={args.target_quality}")
     config = resolve_config(spec, [*data_sets, *args.set], args.config)
     if args.print_config:
         print(json.dumps(config.to_dict(), indent=1))

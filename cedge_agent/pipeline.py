@@ -38,7 +38,7 @@ from cedge_agent.iql import IQLConfig
 from cedge_agent.rewards import RewardConfig
 from cedge_agent.runs import Run, sha256_json
 from cedge_agent.synthetic import SyntheticConfig
-from cedge_agent.validation import SEED, boolean, check_fields, integer, optional
+from cedge_agent.validation import SEED, boolean, check_fields, integer, one_of, optional
 
 METHODS = ("cedge-planner", "cedge-policy", "diffuser", "iql", "td3bc", "dara", "bosa")
 GUIDANCE_CHOICES = ("all", "none", "domain", "return", "policy")
@@ -58,11 +58,13 @@ class DataConfig:
     # store's; validated against the task, recorded with their content hash
     source_path: str | None = None
     target_path: str | None = None
+    target_quality: str = "medium"  # ODRL's target qualities: random, medium (the paper's), expert
 
     def __post_init__(self) -> None:
         n = integer(1, 100_000_000)
         check_fields(self, {"source_transitions": n, "target_transitions": n,
-                            "target_finetune_steps": integer(0, 100_000_000), "seed": SEED})
+                            "target_finetune_steps": integer(0, 100_000_000), "seed": SEED,
+                            "target_quality": one_of("random", "medium", "expert")})
         for name in ("source_path", "target_path"):
             v = getattr(self, name)
             if v is not None and (not isinstance(v, str) or not v):
@@ -412,7 +414,7 @@ def _load_datasets(spec: RunSpec, config: PipelineConfig) -> tuple[Any, Any]:
     source = datasets.load(spec.task, kind="source", n_transitions=dc.source_transitions, seed=dc.seed,
                            path=dc.source_path)
     target = datasets.load(spec.task, kind="target", n_transitions=dc.target_transitions, seed=dc.seed,
-                           finetune_steps=dc.target_finetune_steps, path=dc.target_path)
+                           finetune_steps=dc.target_finetune_steps, path=dc.target_path, quality=dc.target_quality)
     for ds, path in ((source, dc.source_path), (target, dc.target_path)):
         if not ds.metadata.get("content_sha256"):  # a D4RL/ODRL file: hash its arrays as read
             ds.metadata["content_sha256"] = content_sha256(dict(ds))

@@ -97,11 +97,19 @@ def _target(args) -> int:
     if args.task.endswith("-source"):
         raise ValueError(f"--task {args.task} is a source world; target data need a target task such as "
                          "HalfCheetah-gravity-0.5 (source data: `collect source --robot ROBOT`)")
-    path = args.out or dataset_path(args.task, "target", args.transitions, args.seed, args.finetune_steps)
+    from odrl_envs.datasets.collection import DEFAULT_FINETUNE_STEPS, EXPERT_FINETUNE_STEPS
+
+    if args.finetune_steps is None:
+        args.finetune_steps = {"random": 0, "expert": EXPERT_FINETUNE_STEPS}.get(args.quality, DEFAULT_FINETUNE_STEPS)
+    if args.quality == "random":
+        args.finetune_steps = 0
+    path = args.out or dataset_path(args.task, "target", args.transitions, args.seed, args.finetune_steps,
+                                    quality=args.quality)
     _check_out(path, args.overwrite)
     ds = collect_target(
         args.task,
         args.transitions,
+        quality=args.quality,
         finetune_steps=args.finetune_steps,
         seed=args.seed,
         n_envs=args.n_envs,
@@ -148,9 +156,12 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser("target", help="fine-tune the medium policy in a target world, then collect there")
     t.add_argument("--task", required=True, help="target task id, e.g. HalfCheetah-gravity-0.5")
     t.add_argument("--transitions", type=_COUNT, default=5_000)
+    t.add_argument("--quality", default="medium", choices=["random", "medium", "expert"],
+                   help="ODRL's target qualities: uniform actions, the medium policy, or a long fine-tuning")
     t.add_argument(
-        "--finetune-steps", type=cli_int(0, 100_000_000), default=DEFAULT_FINETUNE_STEPS,
-        help=f"SAC steps in the target world before collecting (default {DEFAULT_FINETUNE_STEPS}; 0: source policy as is)",
+        "--finetune-steps", type=cli_int(0, 100_000_000), default=None,
+        help=f"SAC steps in the target world before collecting (default {DEFAULT_FINETUNE_STEPS} for medium, "
+             "300000 for expert; 0: source policy as is)",
     )
     t.add_argument("--seed", type=_SEED, default=0)
     t.add_argument("--n-envs", type=cli_int(1, 1024), default=None, help="vectorized envs (default: one per 1000 transitions, <= 8)")

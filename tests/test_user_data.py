@@ -69,3 +69,28 @@ def test_two_processes_needing_one_missing_dataset_build_it_once(tmp_path):
     assert outs[0][0].strip() == outs[1][0].strip()
     assert sum("building the target dataset" in err for _, err in outs) == 1
     assert len(list(tmp_path.rglob("*.hdf5"))) == 1
+
+
+def test_target_qualities_random_medium_expert_on_small_budgets(tmp_path, monkeypatch):
+    from odrl_envs import collect, datasets
+
+    monkeypatch.setenv("ODRL_DATA_DIR", str(tmp_path))
+    scores = {}
+    for quality, ft in (("random", None), ("medium", 0), ("expert", 300)):
+        ds = datasets.load("Hopper-gravity-0.5", kind="target", n_transitions=300, finetune_steps=ft, quality=quality,
+                           progress=False)
+        assert ds.metadata["quality"] == quality or (quality == "medium" and ds.metadata["quality"] == "medium")
+        scores[quality] = ds.metadata["normalized_score"]
+    assert scores["random"] < scores["medium"]  # uniform actions fall at once
+    files = sorted(p.name for p in (tmp_path / "target").glob("*.hdf5"))
+    assert files == ["Hopper-gravity-0.5_expert_n300_ft300_seed0.hdf5", "Hopper-gravity-0.5_n300_ft0_seed0.hdf5",
+                     "Hopper-gravity-0.5_random_n300_ft0_seed0.hdf5"]
+    # the CLI and train.py name the same files
+    out = tmp_path / "cli.hdf5"
+    assert collect.main(["target", "--task", "Hopper-gravity-0.5", "--quality", "random", "--transitions", "300",
+                         "--out", str(out)]) == 0
+    np.testing.assert_array_equal(datasets.read_dataset(str(out))["actions"],
+                                  datasets.load("Hopper-gravity-0.5", kind="target", n_transitions=300,
+                                                quality="random")["actions"])
+    assert train.main(["--task", "Hopper-gravity-0.5", "--method", "iql", "--preset", "smoke", "--target-quality",
+                       "random", "--print-config"]) == 0

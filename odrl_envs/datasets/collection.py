@@ -40,6 +40,12 @@ from odrl_envs.envs import MAX_EPISODE_STEPS, ROBOTS
 # cores with nothing else running and ~37 steps/s next to two background trainings (measured),
 # so 15,000 steps take 5-7 minutes; the 5,000-transition collection adds seconds.
 DEFAULT_FINETUNE_STEPS = 15_000
+# ODRL's target qualities (its --tartype): random = uniform actions; medium = a policy at about a
+# third of the target's expert return (the source's medium policy, fine-tuned briefly there);
+# expert = a policy trained in the target world toward its expert return (here: the medium policy
+# fine-tuned for a long budget, whose achieved score the metadata records).
+TARGET_QUALITIES = ("random", "medium", "expert")
+EXPERT_FINETUNE_STEPS = 300_000
 DEFAULT_FINETUNE_WARMUP = 2_000
 DEFAULT_SOURCE_ENVS = 16
 MAX_TARGET_ENVS = 8
@@ -461,6 +467,27 @@ def collect_source(
     return Dataset(arrays, meta)
 
 
+def _collect_random(task: str, n_transitions: int, seed: int, n_envs: int, progress: bool,
+                    workers: int | None) -> Dataset:
+    """ODRL's random target quality: uniform actions within the action bounds."""
+    env = gymnasium.make(task)
+    low, high = env.action_space.low.astype(np.float64), env.action_space.high.astype(np.float64)
+    env.close()
+    rng = np.random.default_rng(seed)
+
+    def uniform(obs: np.ndarray) -> np.ndarray:
+        return rng.uniform(low, high, (len(obs), len(low)))
+
+    workers = min(n_envs, default_workers(n_transitions, n_envs) if workers is None else workers)
+    arrays, stats = rollout(uniform, task, n_transitions, n_envs=n_envs, seed=seed, progress=progress,
+                            desc=f"target {task} (random)", workers=workers)
+    returns_meta = _return_metadata(task, arrays, stats)
+    meta = {"task": task, "kind": "target", "quality": "random", "actions_sampled": "uniform in the action bounds",
+            "seed": int(seed), "n_envs": int(n_envs), "workers": int(workers), "finetune_steps": 0,
+            "collect_wall_s": stats["wall_s"], "software": software_versions(), **returns_meta}
+    return Dataset(arrays, meta)
+
+
 def _tensors_sha256(model) -> str:
     from odrl_envs.datasets.behaviour import policy_tensors
 
@@ -515,9 +542,14 @@ def collect_target(
     policy_dir: str | None = None,
     progress: bool = True,
     workers: int | None = None,
+    quality: str = "medium",
 ) -> Dataset:
     """Target data: the robot's medium policy, fine-tuned in the target world for
     ``finetune_steps`` steps (``0``: as it is), rolled out with stochastic actions there.
+    ``quality`` (ODRL's target qualities, :data:`TARGET_QUALITIES`): "medium" as just said;
+    "random": uniform random actions, no policy; "expert": the same fine-tuning with the budget
+    ``finetune_steps`` meant to be long (the CLI's default :data:`EXPERT_FINETUNE_STEPS`); the
+    achieved score is in the metadata.
 
     ``n_envs`` defaults to one env per 1,000 transitions (at most 8), so a 5,000-transition set
     holds whole episodes as ODRL's does. ``workers`` as in :func:`collect_source`.
@@ -534,7 +566,11 @@ def collect_target(
         raise ValueError(f"target world {task!r} is not registered with gymnasium (import odrl_envs first)")
     if finetune_steps < 0:
         raise ValueError(f"finetune_steps must be >= 0, got {finetune_steps}")
+    if quality not in TARGET_QUALITIES:
+        raise ValueError(f"target quality {quality!r} unknown; expected one of {', '.join(TARGET_QUALITIES)}")
     n_envs = n_envs or max(1, min(MAX_TARGET_ENVS, math.ceil(n_transitions / MAX_EPISODE_STEPS)))
+    if quality == "random":
+        return _collect_random(task, n_transitions, seed, n_envs, progress, workers)
     policy_dir = _resolve_policy_dir(robot, policy_dir)
     started = time.perf_counter()
     model, info = load_behaviour_policy(robot, env=gymnasium.make(task), policy_dir=policy_dir)
@@ -558,7 +594,7 @@ def collect_target(
         "finetune_warmup": int(DEFAULT_FINETUNE_WARMUP if finetune_steps > 0 else 0),
         "finetune_wall_s": finetune_s,
         "collecting_policy_sha256": _tensors_sha256(model),
-        "quality": _quality(info),
+        "quality": _quality(info) if quality == "medium" else quality,
         "quality_detail": {
             "finetune_steps": int(finetune_steps),
             "return_mean": returns_meta["return_mean"],

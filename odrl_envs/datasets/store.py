@@ -61,10 +61,12 @@ def dataset_path(
     seed: int = 0,
     finetune_steps: int | None = None,
     root: str | None = None,
+    quality: str = "medium",
 ) -> str:
     """Where :func:`load` keeps the dataset with these settings (it may not exist yet).
 
-    For ``kind="source"`` any task of a robot maps to that robot's source data.
+    For ``kind="source"`` any task of a robot maps to that robot's source data. A target quality
+    other than medium adds its name (medium files keep the names they always had).
     """
     from odrl_envs.datasets.collection import DEFAULT_FINETUNE_STEPS
 
@@ -75,13 +77,16 @@ def dataset_path(
         return os.path.join(root, "source", f"{name}_n{n}_seed{int(seed)}.hdf5")
     n = DEFAULT_TARGET_TRANSITIONS if n_transitions is None else int(n_transitions)
     ft = DEFAULT_FINETUNE_STEPS if finetune_steps is None else int(finetune_steps)
-    return os.path.join(root, "target", f"{name}_n{n}_ft{ft}_seed{int(seed)}.hdf5")
+    q = "" if quality == "medium" else f"_{quality}"
+    return os.path.join(root, "target", f"{name}{q}_n{n}_ft{ft}_seed{int(seed)}.hdf5")
 
 
-def _expected(kind: str, task: str, n: int, seed: int, ft: int | None) -> dict[str, Any]:
+def _expected(kind: str, task: str, n: int, seed: int, ft: int | None, quality: str = "medium") -> dict[str, Any]:
     expected = {"task": task, "kind": kind, "n_transitions": n, "seed": seed}
     if kind == "target":
         expected["finetune_steps"] = ft
+        if quality != "medium":
+            expected["quality"] = quality
     return expected
 
 
@@ -97,6 +102,7 @@ def load(
     policy_dir: str | None = None,
     root: str | None = None,
     progress: bool = True,
+    quality: str = "medium",
 ) -> Dataset:
     """A validated dataset for ``task``.
 
@@ -128,14 +134,20 @@ def load(
         return read_any(os.fspath(path), task=name)
 
     n = int(n_transitions if n_transitions is not None else (DEFAULT_SOURCE_TRANSITIONS if kind == "source" else DEFAULT_TARGET_TRANSITIONS))
-    ft = int(DEFAULT_FINETUNE_STEPS if finetune_steps is None else finetune_steps) if kind == "target" else None
-    file = dataset_path(name, kind, n, seed, ft, root=root)
+    from odrl_envs.datasets.collection import EXPERT_FINETUNE_STEPS, TARGET_QUALITIES
+
+    if quality not in TARGET_QUALITIES:
+        raise ValueError(f"target quality {quality!r} unknown; expected one of {', '.join(TARGET_QUALITIES)}")
+    quality = quality if kind == "target" else "medium"
+    default_ft = {"random": 0, "expert": EXPERT_FINETUNE_STEPS}.get(quality, DEFAULT_FINETUNE_STEPS)
+    ft = int(default_ft if finetune_steps is None or quality == "random" else finetune_steps) if kind == "target" else None
+    file = dataset_path(name, kind, n, seed, ft, root=root, quality=quality)
     if os.path.exists(file):
         try:
             ds = read_dataset(file, task=name)
         except DatasetError as exc:
             raise DatasetError(f"{exc}\nThe data store did not use or overwrite it; delete {file} to rebuild it.") from None
-        for key, want in _expected(kind, name, n, seed, ft).items():
+        for key, want in _expected(kind, name, n, seed, ft, quality).items():
             if ds.metadata.get(key) != want:
                 raise DatasetError(
                     f"{file}: metadata {key}={ds.metadata.get(key)!r}; expected {want!r} for this request. The file was "
@@ -143,7 +155,7 @@ def load(
                 )
         return ds
 
-    command = _command(name, kind, n, seed, ft)
+    command = _command(name, kind, n, seed, ft) + ("" if quality == "medium" else f" --quality {quality}")
     if not build:
         raise FileNotFoundError(f"no {kind} dataset for {name} at {file}; build it with `{command}` or pass build=True")
     from odrl_envs.atomic import check_writable_dir
@@ -157,14 +169,15 @@ def load(
         fcntl.flock(lock, fcntl.LOCK_EX)
         try:
             if os.path.exists(file):
-                return load(task, kind, n_transitions=n, seed=seed, finetune_steps=ft, build=False, root=root)
-            return _build(name, kind, n, seed, ft, file, policy_dir, progress)
+                return load(task, kind, n_transitions=n, seed=seed, finetune_steps=ft, build=False, root=root,
+                            quality=quality)
+            return _build(name, kind, n, seed, ft, file, policy_dir, progress, quality)
         finally:
             fcntl.flock(lock, fcntl.LOCK_UN)
 
 
 def _build(name: str, kind: str, n: int, seed: int, ft: int | None, file: str, policy_dir: str | None,
-           progress: bool) -> Dataset:
+           progress: bool, quality: str = "medium") -> Dataset:
     print(f"odrl_envs: building the {kind} dataset of {name} ({n} transitions, seed {seed}) -> {file}", file=sys.stderr)
     if kind == "source":
         from odrl_envs.datasets.collection import DEFAULT_SOURCE_ENVS, collect_source
@@ -173,7 +186,8 @@ def _build(name: str, kind: str, n: int, seed: int, ft: int | None, file: str, p
     else:
         from odrl_envs.datasets.collection import collect_target
 
-        ds = collect_target(name, n, finetune_steps=ft, seed=seed, policy_dir=policy_dir, progress=progress)
+        ds = collect_target(name, n, finetune_steps=ft, seed=seed, policy_dir=policy_dir, progress=progress,
+                            quality=quality)
     ds.metadata = write_dataset(file, ds, ds.metadata)
     return ds
 
