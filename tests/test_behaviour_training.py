@@ -55,6 +55,15 @@ def test_killed_training_resumes_from_its_checkpoint_and_exports(tmp_path):
     with open(os.path.join(export_dir, "info.json")) as f:
         info = json.load(f)
     assert info == json.loads(json.dumps(record)) and info["timesteps"] in steps
+    try:  # TensorBoard mirrors the evaluations (and SB3's SAC scalars), no duplicates after the resume
+        from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    except ImportError:
+        EventAccumulator = None
+    if EventAccumulator is not None:
+        acc = EventAccumulator(os.path.join(run_dir, "tb", "eval"))
+        acc.Reload()
+        assert [e.step for e in acc.Scalars("behaviour/eval_normalized_score")] == steps
+        assert any(name.startswith("behaviour_sac") for name in os.listdir(os.path.join(run_dir, "tb")))
     model, _ = load_behaviour_policy("Hopper", policy_dir=export_dir)
     obs = np.zeros(11, np.float32)
     a, _ = model.predict(obs, deterministic=True)

@@ -234,14 +234,25 @@ def train_behaviour(config: BehaviourConfig, run_dir: str, export_dir: str | Non
     if model.num_timesteps:
         print(f"resuming {config.robot} behaviour training at {model.num_timesteps} steps")
 
+    writer = None
+    try:  # TensorBoard when installed (the optional extra): SB3's own SAC scalars, and the evaluations
+        from torch.utils.tensorboard import SummaryWriter
+
+        model.tensorboard_log = os.path.join(run_dir, "tb")
+        writer = SummaryWriter(os.path.join(run_dir, "tb", "eval"), purge_step=model.num_timesteps + 1 if model.num_timesteps else None)
+    except ImportError:
+        pass
     started = time.time() - state["wall_time_s"]
     bar = tqdm(total=config.max_timesteps, initial=model.num_timesteps, desc=f"SAC {config.robot}", unit="step")
     progress = _ProgressCallback(bar)
     while model.num_timesteps < config.max_timesteps:
         chunk = min(config.eval_every, config.max_timesteps - model.num_timesteps)
-        model.learn(chunk, callback=progress.callback, reset_num_timesteps=False)
+        model.learn(chunk, callback=progress.callback, reset_num_timesteps=False, tb_log_name="behaviour_sac")
         returns = deterministic_returns(model, env_id, config.eval_episodes, seed=10_000 + config.seed)
         score = float(normalized_score(env_id, returns.mean()))
+        if writer is not None:
+            writer.add_scalar("behaviour/eval_normalized_score", score, model.num_timesteps)
+            writer.flush()
         state["wall_time_s"] = time.time() - started
         log.append(
             {
@@ -267,6 +278,8 @@ def train_behaviour(config: BehaviourConfig, run_dir: str, export_dir: str | Non
             break
     bar.close()
     env.close()
+    if writer is not None:
+        writer.close()
     if state["candidate"] is None:
         raise RuntimeError(
             f"{config.robot}: no evaluation reached the medium band "
