@@ -32,7 +32,7 @@ def _evaluate(args) -> int:
     if args.run:
         record = read_record(args.run)
         stages = record["stages"]
-        agent_stage = next((s for s in ("planner", "iql", "td3bc", "bosa") if stages.get(s, {}).get("status") == "done"), None)
+        agent_stage = next((s for s in ("planner", "iql", "td3bc", "bosa", "mobody") if stages.get(s, {}).get("status") == "done"), None)
         if agent_stage is None:
             raise ValueError(f"{args.run}: no trained agent yet (stages done: "
                              f"{[s for s, v in stages.items() if v.get('status') == 'done']}); resume train.py")

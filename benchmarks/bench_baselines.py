@@ -4,7 +4,7 @@
 
 For each learner (IQL for reference, TD3-BC; DARA's training is IQL's on augmented rewards plus
 its classifier pre-training, timed as classifier steps/s at 128 + 128; BOSA's two phases at its
-128 + 128 batch) and each variant (float32 eager, bfloat16 compiled), the median of --repeats windows of --window updates, variants
+128 + 128 batch; MOBODY's two phases) and each variant (float32 eager, bfloat16 compiled), the median of --repeats windows of --window updates, variants
 interleaved so background load hits them alike. The load average is printed: other work on the
 same cores lowers every figure. Target (issue: baselines): >= 150 updates/s on 2 cores in the fast
 path.
@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from cedge_agent.baselines.bosa import BOSA, BOSAConfig
+from cedge_agent.baselines.mobody import MOBODY, MOBODYConfig
 from cedge_agent.baselines.td3bc import TD3BC, TD3BCConfig
 from cedge_agent.energies import DomainEnergy
 from cedge_agent.iql import IQL, IQLConfig
@@ -60,6 +61,28 @@ def bosa_rates(window: int, repeats: int) -> list[float]:
             rates.append(window / (time.perf_counter() - t0))
         out.append(float(np.median(rates)))
     return out
+
+
+def mobody_rates(window: int, repeats: int) -> list[float]:
+    """MOBODY's two phases at 256 + 256 (+ 256 rollout rows): model training, then TD3 with rollouts."""
+    learner_rates = []
+    for model_steps in (10**9 - 1, 0):
+        torch.manual_seed(0)
+        learner = MOBODY(OBS, ACT, MOBODYConfig(model_steps=model_steps, max_steps=10**9, rollout_starts=1000))
+        data = torch.randn(20_000, 2 * OBS + 2 * ACT + 2, generator=torch.Generator().manual_seed(0))
+        data[:, OBS : OBS + ACT] = data[:, OBS : OBS + ACT].tanh()
+        data[:, -1] = 0.0
+        sampler = MixedSampler([data[:10_000], data[10_000:]], [256, 256], 0)
+        for _ in range(10):
+            learner.update(sampler.sample())
+        rates = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            for _ in range(window):
+                learner.update(sampler.sample())
+            rates.append(window / (time.perf_counter() - t0))
+        learner_rates.append(float(np.median(rates)))
+    return learner_rates
 
 
 def classifier_rate(window: int, repeats: int) -> float:
@@ -109,6 +132,8 @@ def main() -> None:
                                      ("VAE pre-training", "bfloat16"), ("supported TD3", "bfloat16")],
                                     bosa_rates(args.window, args.repeats)):
         print(f"| BOSA {phase} | {dtype} eager (128 + 128) | {rate:.0f} |")
+    for phase, rate in zip(("model training", "TD3 + rollouts (every 1,000 updates)"), mobody_rates(args.window, args.repeats)):
+        print(f"| MOBODY {phase} | float32 eager (256 + 256 + 256) | {rate:.0f} |")
 
 
 if __name__ == "__main__":

@@ -8,6 +8,7 @@ Methods and the stages they run, in order:
     iql            data, iql (on --data: source, target or source+target), evaluate
     td3bc          data, td3bc (on --data), evaluate
     bosa           data, bosa (VAE supports pre-trained, then supported TD3 on source + target), evaluate
+    mobody         data, dara (domain classifiers), mobody (target model, rollouts, TD3 + Q-weighted BC), evaluate
     dara           data, dara (domain classifiers), iql (reward-augmented source + target), evaluate
 
 The prior is the expensive part and depends only on the robot, its training data and its config,
@@ -32,6 +33,7 @@ import torch
 
 from cedge_agent.baselines.bosa import BOSAConfig
 from cedge_agent.baselines.dara import DARAConfig
+from cedge_agent.baselines.mobody import MOBODYConfig
 from cedge_agent.baselines.td3bc import TD3BCConfig
 from cedge_agent.config import CEDGEConfig, GuidanceConfig, diffuser_guidance, make_config, prior_config_from_dict
 from cedge_agent.iql import IQLConfig
@@ -40,7 +42,7 @@ from cedge_agent.runs import Run, sha256_json
 from cedge_agent.synthetic import SyntheticConfig
 from cedge_agent.validation import SEED, boolean, check_fields, integer, one_of, optional
 
-METHODS = ("cedge-planner", "cedge-policy", "diffuser", "iql", "td3bc", "dara", "bosa")
+METHODS = ("cedge-planner", "cedge-policy", "diffuser", "iql", "td3bc", "dara", "bosa", "mobody")
 GUIDANCE_CHOICES = ("all", "none", "domain", "return", "policy")
 DATA_CHOICES = ("source", "target", "source+target")
 PRESETS = ("paper", "cpu", "quickstart", "smoke")
@@ -99,6 +101,7 @@ class PipelineConfig:
     td3bc: TD3BCConfig = field(default_factory=lambda: TD3BCConfig(max_steps=500_000))
     dara: DARAConfig = field(default_factory=DARAConfig)
     bosa: BOSAConfig = field(default_factory=BOSAConfig)
+    mobody: MOBODYConfig = field(default_factory=MOBODYConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     # IQL's locomotion reward scaling: rewards x 1000 / (max - min episode return of the real data).
     iql_reward_normalization: bool = True
@@ -141,6 +144,7 @@ def preset_config(preset: str, task: str, seed: int = 0) -> PipelineConfig:
             td3bc=TD3BCConfig(max_steps=500_000, seed=seed, compile=True),
             dara=DARAConfig(seed=seed),
             bosa=BOSAConfig(seed=seed),
+            mobody=MOBODYConfig(seed=seed),
         )
     if preset == "cpu":
         return PipelineConfig(
@@ -154,6 +158,8 @@ def preset_config(preset: str, task: str, seed: int = 0) -> PipelineConfig:
             # a tenth of ODRL's budget, its share of VAE pre-training kept (1/5)
             bosa=BOSAConfig(max_steps=50_000, vae_steps=10_000, matmul_dtype="bfloat16", seed=seed,
                             **_iql_intervals(50_000, 5)),
+            mobody=MOBODYConfig(max_steps=50_000, model_steps=10_000, rollout_starts=500, rollout_buffer=50_000,
+                                seed=seed, **_iql_intervals(50_000, 5)),
             eval=EvalConfig(episodes=10, n_envs=5, planner_episodes=5),
         )
     if preset == "quickstart":
@@ -175,6 +181,8 @@ def preset_config(preset: str, task: str, seed: int = 0) -> PipelineConfig:
             td3bc=TD3BCConfig(max_steps=5_000, seed=seed, **_iql_intervals(5_000)),
             dara=DARAConfig(steps=1_000, ckpt_every=500, seed=seed),
             bosa=BOSAConfig(max_steps=6_000, vae_steps=1_000, seed=seed, **_iql_intervals(6_000)),
+            mobody=MOBODYConfig(max_steps=6_000, model_steps=1_000, rollout_starts=256, rollout_buffer=20_000,
+                                seed=seed, **_iql_intervals(6_000)),
             eval=EvalConfig(episodes=2, n_envs=2, planner_episodes=1),
             planner_replan_every=2,
         )
@@ -190,6 +198,8 @@ def preset_config(preset: str, task: str, seed: int = 0) -> PipelineConfig:
         dara=DARAConfig(steps=50, hidden=32, log_every=10, ckpt_every=25, seed=seed),
         bosa=BOSAConfig(hidden_dim=32, vae_hidden=32, ensemble=2, batch_size=32, max_steps=60, vae_steps=20,
                         seed=seed, **_iql_intervals(60)),
+        mobody=MOBODYConfig(hidden_dim=32, latent_dim=16, batch_size=32, max_steps=60, model_steps=20, rollout_every=10,
+                            rollout_starts=16, rollout_buffer=500, seed=seed, **_iql_intervals(60)),
         eval=EvalConfig(episodes=1, n_envs=1, planner_episodes=1, max_episode_steps=25),
     )
 
@@ -653,6 +663,20 @@ class Pipeline:
                    progress=self.progress, dataset_names=["source", "target"])
         return {"agent": self.path("bosa", "policy.zip"), "kind": "sb3"}, False
 
+    def stage_mobody(self) -> tuple[dict, bool]:
+        from cedge_agent.baselines.dara import augment_rewards, load_classifiers
+        from cedge_agent.baselines.mobody import train_mobody
+
+        source, target = self.datasets()
+        clf, dara_config = load_classifiers(self.path("dara"), self.device)  # DARA-regularized source rewards
+        low, high = self._action_bounds()
+        config = self.config.mobody
+        train_mobody([augment_rewards(source, clf, dara_config), target], self.path("mobody"), config,
+                     action_low=low, action_high=high, eval_env=self.spec.task if config.eval_every > 0 else None,
+                     task=self.spec.task, device=self.device, progress=self.progress,
+                     dataset_names=["source (DARA)", "target"])
+        return {"agent": self.path("mobody", "policy.zip"), "kind": "sb3"}, False
+
     def stage_dara(self) -> tuple[dict, bool]:
         from cedge_agent.baselines.dara import penalty_summary, train_classifiers
 
@@ -686,6 +710,7 @@ class Pipeline:
             "td3bc": ["data", "td3bc", "evaluate"],
             "dara": ["data", "dara", "iql", "evaluate"],
             "bosa": ["data", "bosa", "evaluate"],
+            "mobody": ["data", "dara", "mobody", "evaluate"],
         }[self.spec.method]
 
     def execute(self, evaluate: bool = True) -> dict:
@@ -716,7 +741,8 @@ def _exclusive(lock_path: str):
 
 def agent_stage_of(method: str) -> str:
     """The stage whose output is the method's agent."""
-    return {"cedge-planner": "planner", "diffuser": "planner", "td3bc": "td3bc", "bosa": "bosa"}.get(method, "iql")
+    return {"cedge-planner": "planner", "diffuser": "planner", "td3bc": "td3bc", "bosa": "bosa",
+            "mobody": "mobody"}.get(method, "iql")
 
 
 def agent_task(agent) -> str | None:

@@ -135,7 +135,7 @@ def test_dara_classifiers_find_source_transitions_more_source_like(tmp_path):
         assert torch.equal(p, q)
 
 
-@pytest.mark.parametrize("method, zip_class", [("td3bc", "TD3"), ("dara", "SAC"), ("bosa", "TD3")])
+@pytest.mark.parametrize("method, zip_class", [("td3bc", "TD3"), ("dara", "SAC"), ("bosa", "TD3"), ("mobody", "TD3")])
 def test_baselines_run_through_train_py_and_reload(method, zip_class, tmp_path, monkeypatch):
     import stable_baselines3 as sb3
 
@@ -149,10 +149,10 @@ def test_baselines_run_through_train_py_and_reload(method, zip_class, tmp_path, 
     assert train_cli.main(argv) == 0
     record = json.load(open(run / "run.json"))
     assert all(s["status"] == "done" for s in record["stages"].values())
-    if method == "dara":
+    if method in ("dara", "mobody"):
         out = record["stages"]["dara"]["outputs"]
         assert np.isfinite(out["delta_source_mean"]) and np.isfinite(out["delta_target_mean"])
-    agent_dir = {"td3bc": "td3bc", "bosa": "bosa"}.get(method, "iql")
+    agent_dir = {"td3bc": "td3bc", "bosa": "bosa", "mobody": "mobody"}.get(method, "iql")
     model = getattr(sb3, zip_class).load(run / agent_dir / "policy.zip", device="cpu")
     assert model.predict(np.zeros(17, np.float32), deterministic=True)[0].shape == (6,)
     assert evaluate_cli.main(["--run", str(run), "--episodes", "1", "--seeds", "3", "--n-envs", "1"]) == 0
@@ -228,3 +228,66 @@ def test_bosa_pretrains_its_vaes_before_touching_actor_and_critics_and_resumes_e
     for p, q in zip([*straight.actor.parameters(), *straight.q.parameters(), *straight.vae_policy.parameters()],
                     [*resumed.actor.parameters(), *resumed.q.parameters(), *resumed.vae_policy.parameters()]):
         assert torch.equal(p, q)
+
+
+# ---- MOBODY -----------------------------------------------------------------------------------------
+from cedge_agent.baselines.mobody import MOBODY, MOBODYConfig, train_mobody  # noqa: E402
+
+MOBODY_SMALL = MOBODYConfig(hidden_dim=16, latent_dim=8, batch_size=16, max_steps=40, model_steps=10,
+                            rollout_every=5, rollout_starts=8, rollout_horizon=3, rollout_buffer=200,
+                            log_every=10, checkpoint_every=20, eval_every=0)
+
+
+def test_mobody_domains_share_the_state_encoder_and_transition_but_not_the_action_encoders():
+    learner = MOBODY(3, 1, MOBODY_SMALL)
+    rows = learner.pack_transitions(bandit(16, 0))
+    obs, act, _, rew, nxt, _ = learner.split(rows)
+    pred, _ = learner.dynamics(obs, act, 1)  # the target domain
+    (pred - nxt).square().mean().backward()
+    dyn = learner.dynamics
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in dyn.state_encoder.parameters())
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in dyn.transition.parameters())
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in dyn.action_encoders[1].parameters())
+    assert all(p.grad is None for p in dyn.action_encoders[0].parameters())  # psi_src untouched by target data
+
+
+def test_mobody_target_q_weighted_bc_against_its_closed_form():
+    learner = MOBODY(3, 1, dataclasses.replace(MOBODY_SMALL, alpha=2.5, bc_weight=0.5))
+    _constant_last_layers(learner, q_value=3.0, q_target_value=0.0)  # equal Q: uniform weights; pi == 0
+    rows = learner.pack_transitions(bandit(32, 0))
+    target = rows[16:]
+    loss, bc = learner.actor_loss(rows, target)
+    t_act = target[:, 3:4]
+    assert bc.item() == pytest.approx(t_act.square().sum(-1).mean().item(), rel=1e-5)
+    assert loss.item() == pytest.approx(-2.5 + 0.5 * bc.item(), rel=1e-5)
+    # unequal Q: the weights follow softmax(Q / T) x B, so BC leans on the high-Q target actions
+    with torch.no_grad():
+        learner.q.weights[-1][0, 0, 3] = 5.0  # Q_1 grows with the action input
+    _, bc_weighted = learner.actor_loss(rows, target)
+    q = learner.q(torch.cat((target[:, :3], target[:, 3:4]), 1))[0]
+    w = torch.softmax(q, 0) * len(q)
+    assert bc_weighted.item() == pytest.approx((w * t_act.square().sum(-1)).mean().item(), rel=1e-5)
+
+
+def test_mobody_rollouts_stop_at_the_health_rule_and_fill_a_fifo_buffer():
+    learner = MOBODY(11, 3, dataclasses.replace(MOBODY_SMALL, task="Hopper-gravity-0.5", rollout_buffer=20))
+    with torch.no_grad():  # the model predicts the all-zero state: height 0 < 0.7, Hopper is unhealthy
+        learner.dynamics.transition[-1].weight.zero_()
+        learner.dynamics.transition[-1].bias.zero_()
+    starts = learner.pack_transitions(rollout_dataset("Hopper-gravity-0.5", n_episodes=1, ep_len=10, seed=0))[:8]
+    new = learner.rollout(starts)
+    assert len(new) == 8 and bool((new[:, -1] == 1).all())  # one step each, then terminal
+    learner.rollout(starts)
+    learner.rollout(starts)
+    assert len(learner.rollouts) == 20  # FIFO: the oldest rows dropped
+
+
+def test_mobody_resume_is_bit_exact(tmp_path):
+    data = [bandit(300, 0), bandit(200, 5)]
+    straight = train_mobody(data, tmp_path / "a", MOBODY_SMALL, progress=False, export=False)
+    train_mobody(data, tmp_path / "b", MOBODY_SMALL, progress=False, export=False, stop_at_step=23)
+    resumed = train_mobody(data, tmp_path / "b", MOBODY_SMALL, progress=False, export=False)
+    for p, q in zip([*straight.actor.parameters(), *straight.q.parameters(), *straight.dynamics.parameters()],
+                    [*resumed.actor.parameters(), *resumed.q.parameters(), *resumed.dynamics.parameters()]):
+        assert torch.equal(p, q)
+    assert torch.equal(straight.rollouts, resumed.rollouts)
