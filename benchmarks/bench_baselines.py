@@ -41,48 +41,41 @@ def make(kind: str, dtype: str, compiled: bool):
     return learner, MixedSampler([data[:100_000], data[100_000:]], [256, 256], 0)
 
 
-def bosa_rates(window: int, repeats: int) -> list[float]:
-    """BOSA's two phases at its own batch (128 + 128): VAE pre-training, then supported TD3."""
-    torch.manual_seed(0)
-    data = torch.randn(20_000, 2 * OBS + 2 * ACT + 2, generator=torch.Generator().manual_seed(0))
+def _random_sampler(batch: int, rows: int = 20_000) -> MixedSampler:
+    """Packed random transitions (squashed actions, no terminals), ``batch`` rows per domain."""
+    data = torch.randn(rows, 2 * OBS + 2 * ACT + 2, generator=torch.Generator().manual_seed(0))
     data[:, OBS : OBS + ACT] = data[:, OBS : OBS + ACT].tanh()
     data[:, -1] = 0.0
-    sampler = MixedSampler([data[:10_000], data[10_000:]], [128, 128], 0)
-    out = []
-    for vae_steps, dtype in ((10**9 - 1, "float32"), (0, "float32"), (10**9 - 1, "bfloat16"), (0, "bfloat16")):
-        learner = BOSA(OBS, ACT, BOSAConfig(vae_steps=vae_steps, max_steps=10**9, matmul_dtype=dtype))
-        for _ in range(10):
+    return MixedSampler([data[: rows // 2], data[rows // 2 :]], [batch, batch], 0)
+
+
+def _rate(learner, sampler: MixedSampler, window: int, repeats: int) -> float:
+    """Median updates/s over ``repeats`` windows, after a 10-update warm-up."""
+    for _ in range(10):
+        learner.update(sampler.sample())
+    rates = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(window):
             learner.update(sampler.sample())
-        rates = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            for _ in range(window):
-                learner.update(sampler.sample())
-            rates.append(window / (time.perf_counter() - t0))
-        out.append(float(np.median(rates)))
-    return out
+        rates.append(window / (time.perf_counter() - t0))
+    return float(np.median(rates))
+
+
+def bosa_rates(window: int, repeats: int) -> list[float]:
+    """BOSA's two phases at its own batch (128 + 128), fp32 then bf16: VAE pre-training, supported TD3."""
+    torch.manual_seed(0)
+    return [_rate(BOSA(OBS, ACT, BOSAConfig(vae_steps=vae_steps, max_steps=10**9, matmul_dtype=dtype)),
+                  _random_sampler(128), window, repeats)
+            for vae_steps, dtype in ((10**9 - 1, "float32"), (0, "float32"), (10**9 - 1, "bfloat16"), (0, "bfloat16"))]
 
 
 def mobody_rates(window: int, repeats: int) -> list[float]:
     """MOBODY's two phases at 256 + 256 (+ 256 rollout rows): model training, then TD3 with rollouts."""
-    learner_rates = []
-    for model_steps in (10**9 - 1, 0):
-        torch.manual_seed(0)
-        learner = MOBODY(OBS, ACT, MOBODYConfig(model_steps=model_steps, max_steps=10**9, rollout_starts=1000))
-        data = torch.randn(20_000, 2 * OBS + 2 * ACT + 2, generator=torch.Generator().manual_seed(0))
-        data[:, OBS : OBS + ACT] = data[:, OBS : OBS + ACT].tanh()
-        data[:, -1] = 0.0
-        sampler = MixedSampler([data[:10_000], data[10_000:]], [256, 256], 0)
-        for _ in range(10):
-            learner.update(sampler.sample())
-        rates = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            for _ in range(window):
-                learner.update(sampler.sample())
-            rates.append(window / (time.perf_counter() - t0))
-        learner_rates.append(float(np.median(rates)))
-    return learner_rates
+    torch.manual_seed(0)
+    return [_rate(MOBODY(OBS, ACT, MOBODYConfig(model_steps=model_steps, max_steps=10**9, rollout_starts=1000)),
+                  _random_sampler(256), window, repeats)
+            for model_steps in (10**9 - 1, 0)]
 
 
 def classifier_rate(window: int, repeats: int) -> float:

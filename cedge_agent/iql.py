@@ -26,8 +26,6 @@ Conventions inside the learner
 
 from __future__ import annotations
 
-import dataclasses
-import json
 import math
 import os
 from collections.abc import Callable, Mapping, Sequence
@@ -40,9 +38,8 @@ import torch
 from torch import nn
 
 from cedge_agent.offline_rl import (
-    OfflineLearner, TwinQ, compiled, fold_normalizer, mlp, save_sb3_atomic, spaces_only_env, train_offline,
+    LearnerConfig, OfflineLearner, TwinQ, compiled, fold_normalizer, mlp, save_sb3_atomic, spaces_only_env, train_offline,
 )
-from cedge_agent.validation import check_fields
 
 CHECKPOINT_FORMAT = "cedge-iql-v2"  # v2: twin Q stored as batched (2, out, in) weights
 LOSS_NAMES = ("v_loss", "q_loss", "actor_loss", "adv_mean")
@@ -52,7 +49,7 @@ LOSS_NAMES = ("v_loss", "q_loss", "actor_loss", "adv_mean")
 # Hyperparameters
 # --------------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
-class IQLConfig:
+class IQLConfig(LearnerConfig):
     """Every IQL hyperparameter (paper / CORL values by default)."""
 
     hidden_dim: int = 256  # width of the two hidden layers of actor, twin Q and V
@@ -82,40 +79,12 @@ class IQLConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        check_fields(self, {})  # every float finite
-        checks = {
-            "hidden_dim": 0 < self.hidden_dim <= 8192,
-            "lr": self.lr > 0,
-            "gamma": 0 <= self.gamma <= 1,
-            "tau": 0 < self.tau <= 1,
-            "expectile": 0 < self.expectile < 1,
-            "temperature": self.temperature >= 0,
-            "max_adv_weight": self.max_adv_weight > 0,
-            "log_std_min": self.log_std_min < self.log_std_max,
-            "batch_size": self.batch_size > 0,
-            "max_steps": self.max_steps > 0,
-            "action_clip_eps": 0 < self.action_clip_eps < 1,
-            "obs_std_min": self.obs_std_min > 0,
+        self.check({
+            "hidden_dim": 0 < self.hidden_dim <= 8192, "lr": self.lr > 0, "gamma": 0 <= self.gamma <= 1,
+            "tau": 0 < self.tau <= 1, "expectile": 0 < self.expectile < 1, "temperature": self.temperature >= 0,
+            "max_adv_weight": self.max_adv_weight > 0, "log_std_min": self.log_std_min < self.log_std_max,
             "matmul_dtype": self.matmul_dtype in ("float32", "bfloat16"),
-            "eval_every": self.eval_every >= 0,
-            "eval_episodes": self.eval_episodes > 0,
-            "log_every": self.log_every > 0,
-            "checkpoint_every": self.checkpoint_every > 0,
-        }
-        bad = [k for k, ok in checks.items() if not ok]
-        if bad:
-            raise ValueError(
-                f"IQLConfig: invalid value for {', '.join(bad)} "
-                f"({', '.join(f'{k}={getattr(self, k)!r}' for k in bad)}); see the field comments "
-                "for the valid ranges"
-            )
-
-    def to_json(self) -> str:
-        return json.dumps(dataclasses.asdict(self), sort_keys=True)
-
-    @classmethod
-    def from_json(cls, text: str) -> IQLConfig:
-        return cls(**json.loads(text))
+        })
 
 
 IQL_PRESETS: dict[str, IQLConfig] = {

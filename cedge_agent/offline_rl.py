@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import json
 import math
 import os
 import time
@@ -30,6 +31,7 @@ import torch
 from torch import nn
 
 from cedge_agent.checkpoints import CsvLog
+from cedge_agent.validation import check_fields
 from odrl_envs.atomic import atomic_write, atomic_write_bytes, atomic_write_json
 
 REQUIRED_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals")
@@ -149,6 +151,36 @@ class MixedSampler:
             ]
         )
         return self.data.index_select(0, idx.to(self.data.device))
+
+
+# --------------------------------------------------------------------------------------------------
+# The learners' configs: JSON round trip and the checks of what the run loop reads
+# --------------------------------------------------------------------------------------------------
+class LearnerConfig:
+    """Mixin of every learner's frozen config dataclass. ``check(own)`` refuses, naming them, the
+    fields whose own checks fail, together with the run loop's fields (batch_size, max_steps,
+    action_clip_eps, obs_std_min, eval_every, eval_episodes, log_every, checkpoint_every) and any
+    non-finite float."""
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str):
+        return cls(**json.loads(text))
+
+    def check(self, own: Mapping[str, bool]) -> None:
+        check_fields(self, {})  # every float finite
+        loop = {
+            "batch_size": self.batch_size > 0, "max_steps": self.max_steps > 0,
+            "action_clip_eps": 0 < self.action_clip_eps < 1, "obs_std_min": self.obs_std_min > 0,
+            "eval_every": self.eval_every >= 0, "eval_episodes": self.eval_episodes > 0,
+            "log_every": self.log_every > 0, "checkpoint_every": self.checkpoint_every > 0,
+        }
+        bad = [k for k, ok in {**loop, **own}.items() if not ok]
+        if bad:
+            raise ValueError(f"{type(self).__name__}: invalid {', '.join(f'{k}={getattr(self, k)!r}' for k in bad)}; "
+                             "see the field comments for the valid ranges")
 
 
 # --------------------------------------------------------------------------------------------------

@@ -25,8 +25,6 @@ One Adam optimizer serves both VAEs.
 
 from __future__ import annotations
 
-import dataclasses
-import json
 import math
 import os
 from collections.abc import Mapping, Sequence
@@ -38,14 +36,13 @@ import torch
 from torch import nn
 
 from cedge_agent.baselines.td3bc import DeterministicActor, export_td3
-from cedge_agent.offline_rl import OfflineLearner, TwinQ, train_offline
-from cedge_agent.validation import check_fields
+from cedge_agent.offline_rl import LearnerConfig, OfflineLearner, TwinQ, train_offline
 
 LOSS_NAMES = ("vae_loss", "critic_loss", "actor_loss", "mask_ratio", "neg_log_beta")
 
 
 @dataclass(frozen=True)
-class BOSAConfig:
+class BOSAConfig(LearnerConfig):
     hidden_dim: int = 256  # actor and critics
     actor_lr: float = 3e-4
     critic_lr: float = 3e-4
@@ -77,8 +74,7 @@ class BOSAConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        check_fields(self, {})
-        checks = {
+        self.check({
             "hidden_dim": 0 < self.hidden_dim <= 8192, "vae_hidden": 0 < self.vae_hidden <= 8192,
             "actor_lr": self.actor_lr > 0, "critic_lr": self.critic_lr > 0, "vae_lr": self.vae_lr > 0,
             "gamma": 0 <= self.gamma <= 1, "tau": 0 < self.tau <= 1, "policy_freq": self.policy_freq >= 1,
@@ -86,21 +82,8 @@ class BOSAConfig:
             "ensemble": 1 <= self.ensemble <= 64, "vae_steps": 0 <= self.vae_steps < self.max_steps,
             "lambda_policy": self.lambda_policy >= 0, "eps_dyna": self.eps_dyna > 0,
             "conservation_coef": self.conservation_coef >= 0, "num_samples": 1 <= self.num_samples <= 1000,
-            "batch_size": self.batch_size > 0, "max_steps": self.max_steps > 0,
-            "action_clip_eps": 0 < self.action_clip_eps < 1, "obs_std_min": self.obs_std_min > 0,
-            "eval_every": self.eval_every >= 0, "eval_episodes": self.eval_episodes > 0, "log_every": self.log_every > 0,
-            "checkpoint_every": self.checkpoint_every > 0, "matmul_dtype": self.matmul_dtype in ("float32", "bfloat16"),
-        }
-        bad = [k for k, ok in checks.items() if not ok]
-        if bad:
-            raise ValueError(f"BOSAConfig: invalid {', '.join(f'{k}={getattr(self, k)!r}' for k in bad)}")
-
-    def to_json(self) -> str:
-        return json.dumps(dataclasses.asdict(self), sort_keys=True)
-
-    @classmethod
-    def from_json(cls, text: str) -> BOSAConfig:
-        return cls(**json.loads(text))
+            "matmul_dtype": self.matmul_dtype in ("float32", "bfloat16"),
+        })
 
 
 # --------------------------------------------------------------------------------------------------

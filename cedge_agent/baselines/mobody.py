@@ -26,7 +26,6 @@ alone; batches hold ``batch_size`` source + ``batch_size`` target + ``batch_size
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -37,14 +36,13 @@ import torch
 from torch import nn
 
 from cedge_agent.baselines.td3bc import DeterministicActor, export_td3
-from cedge_agent.offline_rl import OfflineLearner, TwinQ, mlp, train_offline
-from cedge_agent.validation import check_fields
+from cedge_agent.offline_rl import LearnerConfig, OfflineLearner, TwinQ, mlp, train_offline
 
 LOSS_NAMES = ("model_loss", "critic_loss", "actor_loss", "bc_loss", "rollout_rows")
 
 
 @dataclass(frozen=True)
-class MOBODYConfig:
+class MOBODYConfig(LearnerConfig):
     hidden_dim: int = 256
     latent_dim: int = 256
     actor_lr: float = 3e-4
@@ -78,8 +76,7 @@ class MOBODYConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        check_fields(self, {})
-        checks = {
+        self.check({
             "hidden_dim": 0 < self.hidden_dim <= 8192, "latent_dim": 0 < self.latent_dim <= 8192,
             "actor_lr": self.actor_lr > 0, "critic_lr": self.critic_lr > 0, "model_lr": self.model_lr > 0,
             "gamma": 0 <= self.gamma <= 1, "tau": 0 < self.tau <= 1, "policy_freq": self.policy_freq >= 1,
@@ -88,21 +85,7 @@ class MOBODYConfig:
             "model_steps": 0 <= self.model_steps < self.max_steps, "rollout_every": self.rollout_every >= 1,
             "rollout_starts": 1 <= self.rollout_starts <= 1_000_000, "rollout_horizon": 1 <= self.rollout_horizon <= 100,
             "rollout_noise": self.rollout_noise >= 0, "rollout_buffer": 1 <= self.rollout_buffer <= 10_000_000,
-            "batch_size": self.batch_size > 0, "max_steps": self.max_steps > 0,
-            "action_clip_eps": 0 < self.action_clip_eps < 1, "obs_std_min": self.obs_std_min > 0,
-            "eval_every": self.eval_every >= 0, "eval_episodes": self.eval_episodes > 0, "log_every": self.log_every > 0,
-            "checkpoint_every": self.checkpoint_every > 0,
-        }
-        bad = [k for k, ok in checks.items() if not ok]
-        if bad:
-            raise ValueError(f"MOBODYConfig: invalid {', '.join(f'{k}={getattr(self, k)!r}' for k in bad)}")
-
-    def to_json(self) -> str:
-        return json.dumps(dataclasses.asdict(self), sort_keys=True)
-
-    @classmethod
-    def from_json(cls, text: str) -> MOBODYConfig:
-        return cls(**json.loads(text))
+        })
 
 
 class DomainDynamics(nn.Module):

@@ -18,8 +18,6 @@ uses min(Q_1, Q_2); this one follows the TD3-BC paper and the seed paper's formu
 
 from __future__ import annotations
 
-import dataclasses
-import json
 import os
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -31,15 +29,14 @@ import torch
 from torch import nn
 
 from cedge_agent.offline_rl import (
-    OfflineLearner, TwinQ, compiled, fold_normalizer, mlp, save_sb3_atomic, spaces_only_env, train_offline,
+    LearnerConfig, OfflineLearner, TwinQ, compiled, fold_normalizer, mlp, save_sb3_atomic, spaces_only_env, train_offline,
 )
-from cedge_agent.validation import check_fields
 
 LOSS_NAMES = ("critic_loss", "actor_loss", "bc_loss", "q_mean")
 
 
 @dataclass(frozen=True)
-class TD3BCConfig:
+class TD3BCConfig(LearnerConfig):
     """TD3-BC's hyperparameters: the paper's (and ODRL's) values by default."""
 
     hidden_dim: int = 256
@@ -66,27 +63,12 @@ class TD3BCConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        check_fields(self, {})  # every float finite
-        checks = {
+        self.check({
             "hidden_dim": 0 < self.hidden_dim <= 8192, "actor_lr": self.actor_lr > 0, "critic_lr": self.critic_lr > 0,
             "gamma": 0 <= self.gamma <= 1, "tau": 0 < self.tau <= 1, "alpha": self.alpha >= 0,
             "policy_noise": self.policy_noise >= 0, "noise_clip": self.noise_clip >= 0, "policy_freq": self.policy_freq >= 1,
-            "batch_size": self.batch_size > 0, "max_steps": self.max_steps > 0,
-            "action_clip_eps": 0 < self.action_clip_eps < 1, "obs_std_min": self.obs_std_min > 0,
-            "matmul_dtype": self.matmul_dtype in ("float32", "bfloat16"), "eval_every": self.eval_every >= 0,
-            "eval_episodes": self.eval_episodes > 0, "log_every": self.log_every > 0,
-            "checkpoint_every": self.checkpoint_every > 0,
-        }
-        bad = [k for k, ok in checks.items() if not ok]
-        if bad:
-            raise ValueError(f"TD3BCConfig: invalid {', '.join(f'{k}={getattr(self, k)!r}' for k in bad)}")
-
-    def to_json(self) -> str:
-        return json.dumps(dataclasses.asdict(self), sort_keys=True)
-
-    @classmethod
-    def from_json(cls, text: str) -> TD3BCConfig:
-        return cls(**json.loads(text))
+            "matmul_dtype": self.matmul_dtype in ("float32", "bfloat16"),
+        })
 
 
 class DeterministicActor(nn.Module):
