@@ -35,8 +35,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from cedge_agent.baselines.td3bc import DeterministicActor, export_td3
-from cedge_agent.offline_rl import LearnerConfig, OfflineLearner, TwinQ, train_offline
+from cedge_agent.baselines.td3bc import TD3Family, export_td3
+from cedge_agent.offline_rl import LearnerConfig, train_offline
 
 LOSS_NAMES = ("vae_loss", "critic_loss", "actor_loss", "mask_ratio", "neg_log_beta")
 
@@ -159,33 +159,21 @@ class ConditionalVAE(nn.Module):
 # --------------------------------------------------------------------------------------------------
 # The learner
 # --------------------------------------------------------------------------------------------------
-class BOSA(OfflineLearner):
+class BOSA(TD3Family):
     NAME = "BOSA"
-    FORMAT = "cedge-bosa-v1"
+    FORMAT = "cedge-bosa-v2"  # v2: the TD3 family's shared state layout
     CONFIG = BOSAConfig
-    NETWORKS = ("actor", "actor_target", "q", "q_target", "vae_policy", "vae_dyna")
+    NETWORKS = (*TD3Family.NETWORKS, "vae_policy", "vae_dyna")
+    OPTIMIZERS = (*TD3Family.OPTIMIZERS, "vae_optimizer")
+    LOSS_NAMES = LOSS_NAMES
+    RNG_OFFSET = 11
 
     def _build(self) -> None:
         c, o, a = self.config, self.obs_dim, self.act_dim
-        self.actor = DeterministicActor(o, a, c.hidden_dim).to(self.device)
-        self.actor_target = DeterministicActor(o, a, c.hidden_dim).to(self.device)
-        self.actor_target.load_state_dict(self.actor.state_dict())
-        self.q = TwinQ(o + a, c.hidden_dim).to(self.device)
-        self.q_target = TwinQ(o + a, c.hidden_dim).to(self.device)
-        self.q_target.load_state_dict(self.q.state_dict())
-        self.actor_target.requires_grad_(False)
-        self.q_target.requires_grad_(False)
+        self._build_td3()
         self.vae_policy = ConditionalVAE(o, a, c.vae_hidden, squash=True).to(self.device)
         self.vae_dyna = ConditionalVAE(o + a, o, c.vae_hidden, members=c.ensemble).to(self.device)
-        fused = self.device.type in ("cpu", "cuda")
-        self.vae_optimizer = torch.optim.Adam([*self.vae_policy.parameters(), *self.vae_dyna.parameters()],
-                                              lr=c.vae_lr, fused=fused)
-        self.critic_optimizer = torch.optim.Adam(self.q.parameters(), lr=c.critic_lr, fused=fused)
-        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=c.actor_lr, fused=fused)
-        self.noise = torch.Generator(device=self.device).manual_seed(c.seed + 11)
-        self._online = [*self.q.parameters(), *self.actor.parameters()]
-        self._targets = [*self.q_target.parameters(), *self.actor_target.parameters()]
-        self._last = torch.zeros(len(LOSS_NAMES))
+        self.vae_optimizer = self.adam([*self.vae_policy.parameters(), *self.vae_dyna.parameters()], c.vae_lr)
 
     def _rows(self, batch: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         b = self.config.batch_size
@@ -201,14 +189,14 @@ class BOSA(OfflineLearner):
         obs, act, _, _, nxt, _ = self.split(batch)
         t_obs, t_act, _, _, t_nxt, _ = self.split(target)
         beta = self.config.vae_beta
-        return (self.vae_policy.loss(obs, act, beta, self.noise)
-                + self.vae_dyna.loss(torch.cat([t_obs, t_act], -1), t_nxt, beta, self.noise)).float()
+        return (self.vae_policy.loss(obs, act, beta, self.rng)
+                + self.vae_dyna.loss(torch.cat([t_obs, t_act], -1), t_nxt, beta, self.rng)).float()
 
     def support_mask(self, obs: torch.Tensor, act: torch.Tensor, nxt: torch.Tensor) -> torch.Tensor:
         """1 where every target-dynamics VAE gives s' a likelihood above eps_dyna, else 0 (B,)."""
         c = self.config
         with torch.no_grad():
-            ll = self.vae_dyna.log_likelihood(torch.cat([obs, act], -1), nxt, c.vae_beta, c.num_samples, self.noise)
+            ll = self.vae_dyna.log_likelihood(torch.cat([obs, act], -1), nxt, c.vae_beta, c.num_samples, self.rng)
         return (ll.float().min(0).values > math.log(c.eps_dyna)).float()
 
     def critic_loss(self, batch: torch.Tensor, eps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -229,7 +217,7 @@ class BOSA(OfflineLearner):
         obs = batch[:, : self.obs_dim]
         pi = self.actor(obs)
         q1 = self.q(torch.cat((obs, pi), 1))[0].float()
-        neg_log_beta = -self.vae_policy.log_likelihood(obs, pi, c.vae_beta, c.num_samples, self.noise)[0].float()
+        neg_log_beta = -self.vae_policy.log_likelihood(obs, pi, c.vae_beta, c.num_samples, self.rng)[0].float()
         return -q1.mean() / q1.abs().mean().detach().clamp_min(1e-8) + c.lambda_policy * neg_log_beta.mean(), \
             neg_log_beta.mean().detach()
 
@@ -240,54 +228,27 @@ class BOSA(OfflineLearner):
 
     def _update(self, batch: torch.Tensor) -> dict[str, torch.Tensor]:
         c = self.config
-        last = self._last.clone()
         if self.step < c.vae_steps:
             loss = self.vae_loss(batch)
             self.vae_optimizer.zero_grad(set_to_none=True)
             loss.backward()
             self.vae_optimizer.step()
-            last[0] = loss.detach()
+            self._last[0] = loss.detach()
         else:
-            eps = (torch.randn((batch.shape[0], self.act_dim), generator=self.noise, device=self.device)
-                   * c.policy_noise).clamp(-c.noise_clip, c.noise_clip)
-            critic, mask_ratio = self.critic_loss(batch, eps)
+            critic, mask_ratio = self.critic_loss(batch, self.smoothing_noise(batch.shape[0]))
             self.critic_optimizer.zero_grad(set_to_none=True)
             critic.backward()
             self.critic_optimizer.step()
-            last[1], last[3] = critic.detach(), mask_ratio
+            self._last[1], self._last[3] = critic.detach(), mask_ratio
             if (self.step + 1) % c.policy_freq == 0:
                 actor, neg_log_beta = self.actor_loss(batch)
                 self.actor_optimizer.zero_grad(set_to_none=True)
                 actor.backward()  # reaches the critic's and VAE's grads too; their next steps zero them
                 self.actor_optimizer.step()
-                with torch.no_grad():
-                    torch._foreach_lerp_(self._targets, self._online, c.tau)
-                last[2], last[4] = actor.detach(), neg_log_beta
+                self.soft_update_targets()
+                self._last[2], self._last[4] = actor.detach(), neg_log_beta
         self.step += 1
-        self._last = last
-        return dict(zip(LOSS_NAMES, last.unbind()))
-
-    @torch.no_grad()
-    def act(self, observations: np.ndarray, deterministic: bool = True) -> np.ndarray:
-        x, single = self.normalized_obs(observations)
-        actions = self.unsquash_actions(self.actor(x).cpu().numpy()).astype(np.float32)
-        return actions[0] if single else actions
-
-    # ---- state --------------------------------------------------------------------------------------
-    def network_state(self) -> dict[str, Any]:
-        out = {name: getattr(self, name).state_dict() for name in self.NETWORKS}
-        out.update(vae_optimizer=self.vae_optimizer.state_dict(), critic_optimizer=self.critic_optimizer.state_dict(),
-                   actor_optimizer=self.actor_optimizer.state_dict(), noise_rng=self.noise.get_state(),
-                   last_losses=self._last.clone())
-        return out
-
-    def load_network_state(self, state: Mapping[str, Any]) -> None:
-        for name in self.NETWORKS:
-            getattr(self, name).load_state_dict(state[name])
-        for name in ("vae_optimizer", "critic_optimizer", "actor_optimizer"):
-            getattr(self, name).load_state_dict(state[name])
-        self.noise.set_state(state["noise_rng"])
-        self._last = state["last_losses"].clone()
+        return self.losses_dict()
 
 
 def train_bosa(datasets: Sequence[Mapping[str, np.ndarray]], run_dir: str | os.PathLike,

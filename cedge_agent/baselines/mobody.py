@@ -35,8 +35,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from cedge_agent.baselines.td3bc import DeterministicActor, export_td3
-from cedge_agent.offline_rl import LearnerConfig, OfflineLearner, TwinQ, mlp, train_offline
+from cedge_agent.baselines.td3bc import TD3Family, export_td3
+from cedge_agent.offline_rl import LearnerConfig, mlp, train_offline
 
 LOSS_NAMES = ("model_loss", "critic_loss", "actor_loss", "bc_loss", "rollout_rows")
 
@@ -103,34 +103,22 @@ class DomainDynamics(nn.Module):
         return out[:, :-1], out[:, -1]
 
 
-class MOBODY(OfflineLearner):
+class MOBODY(TD3Family):
     NAME = "MOBODY"
-    FORMAT = "cedge-mobody-v1"
+    FORMAT = "cedge-mobody-v2"  # v2: the TD3 family's shared state layout
     CONFIG = MOBODYConfig
-    NETWORKS = ("actor", "actor_target", "q", "q_target", "dynamics")
+    NETWORKS = (*TD3Family.NETWORKS, "dynamics")
+    OPTIMIZERS = (*TD3Family.OPTIMIZERS, "model_optimizer")
+    LOSS_NAMES = LOSS_NAMES
+    RNG_OFFSET = 13
 
     def _build(self) -> None:
         c, o, a = self.config, self.obs_dim, self.act_dim
-        self.actor = DeterministicActor(o, a, c.hidden_dim).to(self.device)
-        self.actor_target = DeterministicActor(o, a, c.hidden_dim).to(self.device)
-        self.actor_target.load_state_dict(self.actor.state_dict())
-        self.q = TwinQ(o + a, c.hidden_dim).to(self.device)
-        self.q_target = TwinQ(o + a, c.hidden_dim).to(self.device)
-        self.q_target.load_state_dict(self.q.state_dict())
-        self.actor_target.requires_grad_(False)
-        self.q_target.requires_grad_(False)
+        self._build_td3()
         self.dynamics = DomainDynamics(o, a, c.hidden_dim, c.latent_dim).to(self.device)
-        fused = self.device.type in ("cpu", "cuda")
-        self.model_optimizer = torch.optim.Adam(self.dynamics.parameters(), lr=c.model_lr, fused=fused)
-        self.critic_optimizer = torch.optim.Adam(self.q.parameters(), lr=c.critic_lr, fused=fused)
-        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=c.actor_lr, fused=fused)
-        self.rng = torch.Generator(device=self.device).manual_seed(c.seed + 13)
-        self._online = [*self.q.parameters(), *self.actor.parameters()]
-        self._targets = [*self.q_target.parameters(), *self.actor_target.parameters()]
-        width = 2 * o + 2 * a + 2
-        self.rollouts = torch.zeros(0, width, device=self.device)  # packed rows, as pack_transitions makes
+        self.model_optimizer = self.adam(self.dynamics.parameters(), c.model_lr)
+        self.rollouts = torch.zeros(0, 2 * o + 2 * a + 2, device=self.device)  # packed rows, as pack_transitions makes
         self._health: Callable[[np.ndarray], np.ndarray] | None = None
-        self._last = torch.zeros(len(LOSS_NAMES))
 
     def _parts(self, batch: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         b = self.config.batch_size
@@ -201,61 +189,41 @@ class MOBODY(OfflineLearner):
 
     def update(self, batch: torch.Tensor) -> dict[str, torch.Tensor]:
         c = self.config
-        last = self._last.clone()
         source, target = self._parts(batch)
         if self.step < c.model_steps:
             loss = self.model_loss(batch)
             self.model_optimizer.zero_grad(set_to_none=True)
             loss.backward()
             self.model_optimizer.step()
-            last[0] = loss.detach()
+            self._last[0] = loss.detach()
         else:
             if (self.step - c.model_steps) % c.rollout_every == 0:
                 starts = torch.randint(len(target), (c.rollout_starts,), generator=self.rng, device=self.device)
                 self.rollout(target[starts])
             picks = torch.randint(len(self.rollouts), (c.batch_size,), generator=self.rng, device=self.device)
             rows = torch.cat([source, target, self.rollouts[picks]])
-            eps = (torch.randn((len(rows), self.act_dim), generator=self.rng, device=self.device)
-                   * c.policy_noise).clamp(-c.noise_clip, c.noise_clip)
-            critic = self.critic_loss(rows, eps)
+            critic = self.critic_loss(rows, self.smoothing_noise(len(rows)))
             self.critic_optimizer.zero_grad(set_to_none=True)
             critic.backward()
             self.critic_optimizer.step()
-            last[1], last[4] = critic.detach(), float(len(self.rollouts))
+            self._last[1], self._last[4] = critic.detach(), float(len(self.rollouts))
             if (self.step + 1) % c.policy_freq == 0:
                 actor, bc = self.actor_loss(rows, target)
                 self.actor_optimizer.zero_grad(set_to_none=True)
                 actor.backward()
                 self.actor_optimizer.step()
-                with torch.no_grad():
-                    torch._foreach_lerp_(self._targets, self._online, c.tau)
-                last[2], last[3] = actor.detach(), bc
+                self.soft_update_targets()
+                self._last[2], self._last[3] = actor.detach(), bc
         self.step += 1
-        self._last = last
-        return dict(zip(LOSS_NAMES, last.unbind()))
+        return self.losses_dict()
 
-    @torch.no_grad()
-    def act(self, observations: np.ndarray, deterministic: bool = True) -> np.ndarray:
-        x, single = self.normalized_obs(observations)
-        actions = self.unsquash_actions(self.actor(x).cpu().numpy()).astype(np.float32)
-        return actions[0] if single else actions
-
-    # ---- state --------------------------------------------------------------------------------------
+    # ---- state: the rollout buffer is part of it (exact resume) ------------------------------------
     def network_state(self) -> dict[str, Any]:
-        out = {name: getattr(self, name).state_dict() for name in self.NETWORKS}
-        out.update(model_optimizer=self.model_optimizer.state_dict(), critic_optimizer=self.critic_optimizer.state_dict(),
-                   actor_optimizer=self.actor_optimizer.state_dict(), rng=self.rng.get_state(),
-                   rollouts=self.rollouts.cpu().clone(), last_losses=self._last.clone())
-        return out
+        return {**super().network_state(), "rollouts": self.rollouts.cpu().clone()}
 
     def load_network_state(self, state: Mapping[str, Any]) -> None:
-        for name in self.NETWORKS:
-            getattr(self, name).load_state_dict(state[name])
-        for name in ("model_optimizer", "critic_optimizer", "actor_optimizer"):
-            getattr(self, name).load_state_dict(state[name])
-        self.rng.set_state(state["rng"])
+        super().load_network_state(state)
         self.rollouts = state["rollouts"].to(self.device)
-        self._last = state["last_losses"].clone()
 
 
 def train_mobody(datasets: Sequence[Mapping[str, np.ndarray]], run_dir: str | os.PathLike,

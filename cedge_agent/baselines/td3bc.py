@@ -82,15 +82,19 @@ class DeterministicActor(nn.Module):
         return torch.tanh(self.net(obs))
 
 
-class TD3BC(OfflineLearner):
-    """TD3-BC learner; `update(batch)` is one critic step (and, every policy_freq, one actor step)."""
+class TD3Family(OfflineLearner):
+    """What TD3-BC, BOSA and MOBODY share: a deterministic actor and twin critics with their targets
+    (built by ``_build_td3``), their Adam optimizers, one generator ``rng`` for every random draw of
+    an update (resumable), the last losses ``_last`` (one entry per LOSS_NAMES), the targets'
+    soft update, the deterministic ``act`` and the state of all of these. A subclass adds its own
+    networks to NETWORKS and its optimizers to OPTIMIZERS."""
 
-    NAME = "TD3BC"
-    FORMAT = "cedge-td3bc-v1"
-    CONFIG = TD3BCConfig
     NETWORKS = ("actor", "actor_target", "q", "q_target")
+    OPTIMIZERS: tuple[str, ...] = ("critic_optimizer", "actor_optimizer")
+    LOSS_NAMES: tuple[str, ...] = ()
+    RNG_OFFSET = 0
 
-    def _build(self) -> None:
+    def _build_td3(self) -> None:
         c, o, a = self.config, self.obs_dim, self.act_dim
         self.actor = DeterministicActor(o, a, c.hidden_dim).to(self.device)
         self.actor_target = DeterministicActor(o, a, c.hidden_dim).to(self.device)
@@ -100,16 +104,62 @@ class TD3BC(OfflineLearner):
         self.q_target.load_state_dict(self.q.state_dict())
         self.actor_target.requires_grad_(False)
         self.q_target.requires_grad_(False)
-        fused = self.device.type in ("cpu", "cuda")
-        self.critic_optimizer = torch.optim.Adam(self.q.parameters(), lr=c.critic_lr, fused=fused)
-        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=c.actor_lr, fused=fused)
-        self.noise = torch.Generator(device=self.device).manual_seed(c.seed + 7)  # target smoothing, resumable
+        self.critic_optimizer = self.adam(self.q.parameters(), c.critic_lr)
+        self.actor_optimizer = self.adam(self.actor.parameters(), c.actor_lr)
+        self.rng = torch.Generator(device=self.device).manual_seed(c.seed + self.RNG_OFFSET)
         self._online = [*self.q.parameters(), *self.actor.parameters()]
         self._targets = [*self.q_target.parameters(), *self.actor_target.parameters()]
+        self._last = torch.zeros(len(self.LOSS_NAMES), device=self.device)
+
+    def adam(self, params, lr: float) -> torch.optim.Adam:
+        return torch.optim.Adam(params, lr=lr, fused=self.device.type in ("cpu", "cuda"))
+
+    def smoothing_noise(self, rows: int) -> torch.Tensor:
+        """TD3's target policy smoothing: clip(N(0, policy_noise^2), +-noise_clip), (rows, act)."""
+        c = self.config
+        return (torch.randn((rows, self.act_dim), generator=self.rng, device=self.device) * c.policy_noise).clamp(
+            -c.noise_clip, c.noise_clip)
+
+    def soft_update_targets(self) -> None:
+        with torch.no_grad():
+            torch._foreach_lerp_(self._targets, self._online, self.config.tau)
+
+    def losses_dict(self) -> dict[str, torch.Tensor]:
+        return dict(zip(self.LOSS_NAMES, self._last.clone().unbind()))
+
+    @torch.no_grad()
+    def act(self, observations: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        """obs (obs_dim,) or (B, obs_dim) -> actions in [action_low, action_high] (deterministic policy)."""
+        x, single = self.normalized_obs(observations)
+        actions = self.unsquash_actions(self.actor(x).float().cpu().numpy()).astype(np.float32)
+        return actions[0] if single else actions
+
+    def network_state(self) -> dict[str, Any]:
+        out = {name: getattr(self, name).state_dict() for name in (*self.NETWORKS, *self.OPTIMIZERS)}
+        out.update(rng=self.rng.get_state(), last_losses=self._last.clone())
+        return out
+
+    def load_network_state(self, state: Mapping[str, Any]) -> None:
+        for name in (*self.NETWORKS, *self.OPTIMIZERS):
+            getattr(self, name).load_state_dict(state[name])
+        self.rng.set_state(state["rng"].cpu())
+        self._last = state["last_losses"].to(self.device).clone()
+
+
+class TD3BC(TD3Family):
+    """TD3-BC learner; `update(batch)` is one critic step (and, every policy_freq, one actor step)."""
+
+    NAME = "TD3BC"
+    FORMAT = "cedge-td3bc-v2"  # v2: the TD3 family's shared state layout
+    CONFIG = TD3BCConfig
+    LOSS_NAMES = LOSS_NAMES
+    RNG_OFFSET = 7
+
+    def _build(self) -> None:
+        self._build_td3()
         self._critic_fn: Callable | None = None
         self._actor_fn: Callable | None = None
         self.compile_failed = False
-        self._last_actor = (torch.zeros(()), torch.zeros(()), torch.zeros(()))
 
     def _autocast(self):
         return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.config.matmul_dtype == "bfloat16")
@@ -145,47 +195,20 @@ class TD3BC(OfflineLearner):
             self._actor_fn = compiled(self.actor_loss, self, "TD3BC actor")
         critic_fn = self._critic_fn or self.critic_loss
         actor_fn = self._actor_fn or self.actor_loss
-        act_shape = (batch.shape[0], self.act_dim)
-        eps = (torch.randn(act_shape, generator=self.noise, device=self.device) * c.policy_noise).clamp(
-            -c.noise_clip, c.noise_clip)
-        critic_loss = critic_fn(batch, eps)
+        critic_loss = critic_fn(batch, self.smoothing_noise(batch.shape[0]))
         self.critic_optimizer.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_optimizer.step()
         self.step += 1
+        self._last[0] = critic_loss.detach()
         if self.step % c.policy_freq == 0:
             actor_loss, bc, q_mean = actor_fn(batch)
             self.actor_optimizer.zero_grad(set_to_none=True)
             actor_loss.backward()  # also reaches the critic's grads; the next critic step zeroes them
             self.actor_optimizer.step()
-            with torch.no_grad():
-                torch._foreach_lerp_(self._targets, self._online, c.tau)
-            self._last_actor = (actor_loss.detach(), bc.detach(), q_mean)
-        actor_loss, bc, q_mean = self._last_actor
-        return {"critic_loss": critic_loss.detach(), "actor_loss": actor_loss, "bc_loss": bc, "q_mean": q_mean}
-
-    # ---- acting -------------------------------------------------------------------------------------
-    @torch.no_grad()
-    def act(self, observations: np.ndarray, deterministic: bool = True) -> np.ndarray:
-        """obs (obs_dim,) or (B, obs_dim) -> actions in [action_low, action_high] (deterministic policy)."""
-        x, single = self.normalized_obs(observations)
-        actions = self.unsquash_actions(self.actor(x).cpu().numpy()).astype(np.float32)
-        return actions[0] if single else actions
-
-    # ---- state --------------------------------------------------------------------------------------
-    def network_state(self) -> dict[str, Any]:
-        out = {name: getattr(self, name).state_dict() for name in self.NETWORKS}
-        out.update(critic_optimizer=self.critic_optimizer.state_dict(), actor_optimizer=self.actor_optimizer.state_dict(),
-                   noise_rng=self.noise.get_state(), last_actor=torch.stack([t.float().cpu() for t in self._last_actor]))
-        return out
-
-    def load_network_state(self, state: Mapping[str, Any]) -> None:
-        for name in self.NETWORKS:
-            getattr(self, name).load_state_dict(state[name])
-        self.critic_optimizer.load_state_dict(state["critic_optimizer"])
-        self.actor_optimizer.load_state_dict(state["actor_optimizer"])
-        self.noise.set_state(state["noise_rng"])
-        self._last_actor = tuple(state["last_actor"].to(self.device).unbind())
+            self.soft_update_targets()
+            self._last[1:] = torch.stack([actor_loss.detach(), bc.detach(), q_mean]).float()
+        return self.losses_dict()
 
 
 def train_td3bc(
