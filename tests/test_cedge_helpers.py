@@ -59,3 +59,28 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(prev)
+
+
+def smoke_models(run_dir: str):
+    """The smoke-preset prior and energies of HalfCheetah trained on small random-action data:
+    (source, target, config, prior, energies), written to ``run_dir``."""
+    from cedge_agent.config import make_config
+    from cedge_agent.diffusion import train_prior
+    from cedge_agent.energies import train_energies
+
+    src = rollout_dataset(n_episodes=3, ep_len=40, seed=0)
+    trg = rollout_dataset(n_episodes=2, ep_len=40, seed=10)
+    cfg = make_config("smoke", "HalfCheetah")
+    prior = train_prior(src, cfg, run_dir, progress=False)
+    return src, trg, cfg, prior, train_energies(src, trg, prior, cfg, run_dir, progress=False)
+
+
+def smoke_planner(run_dir: str):
+    """A CEDGE planner (seed 3) on the models of :func:`smoke_models`: (planner, source, config)."""
+    from cedge_agent import CEDGEPlanner
+
+    src, _, cfg, prior, es = smoke_models(run_dir)
+    env = gymnasium.make("HalfCheetah-source")
+    planner = CEDGEPlanner(prior, es, cfg.guidance, env.action_space, seed=3)
+    env.close()
+    return planner, src, cfg

@@ -11,11 +11,10 @@ import torch.nn.functional as F
 from cedge_agent.config import GuidanceConfig, make_config
 from cedge_agent.data import GaussianNormalizer, SegmentDataset
 from cedge_agent.diffusion import TrajectoryPrior, prior_loss, train_prior
-from cedge_agent.energies import DomainEnergy, EnergySet, train_energies
+from cedge_agent.energies import DomainEnergy, EnergySet
 from cedge_agent.nets import TemporalConv, TemporalDown, TemporalUp, TemporalUnet
 from cedge_agent.sampler import GuidedSampler
-from test_cedge_helpers import one_thread
-from test_cedge_helpers import rollout_dataset, toy_dynamics_dataset
+from test_cedge_helpers import one_thread, smoke_models, toy_dynamics_dataset
 
 _threads = pytest.fixture(scope="module", autouse=True)(one_thread)
 
@@ -23,11 +22,7 @@ _threads = pytest.fixture(scope="module", autouse=True)(one_thread)
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     d = tmp_path_factory.mktemp("cedge")
-    src = rollout_dataset(n_episodes=3, ep_len=40, seed=0)
-    trg = rollout_dataset(n_episodes=2, ep_len=40, seed=10)
-    cfg = make_config("smoke", "HalfCheetah")
-    prior = train_prior(src, cfg, str(d / "run"), progress=False)
-    es = train_energies(src, trg, prior, cfg, str(d / "run"), progress=False)
+    src, trg, cfg, prior, es = smoke_models(str(d / "run"))
     return {"dir": d, "src": src, "trg": trg, "cfg": cfg, "prior": prior, "energies": es}
 
 

@@ -10,10 +10,8 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 
 from cedge_agent import CEDGEPlanner
-from cedge_agent.config import make_config
-from cedge_agent.diffusion import TrajectoryPrior, train_prior
-from cedge_agent.energies import train_energies
-from test_cedge_helpers import one_thread, rollout_dataset
+from cedge_agent.diffusion import TrajectoryPrior
+from test_cedge_helpers import one_thread, smoke_planner
 
 _threads = pytest.fixture(scope="module", autouse=True)(one_thread)
 
@@ -21,14 +19,7 @@ _threads = pytest.fixture(scope="module", autouse=True)(one_thread)
 @pytest.fixture(scope="module")
 def planner(tmp_path_factory):
     d = tmp_path_factory.mktemp("planner")
-    src = rollout_dataset(n_episodes=3, ep_len=40, seed=0)
-    trg = rollout_dataset(n_episodes=2, ep_len=40, seed=10)
-    cfg = make_config("smoke", "HalfCheetah")
-    prior = train_prior(src, cfg, str(d / "run"), progress=False)
-    es = train_energies(src, trg, prior, cfg, str(d / "run"), progress=False)
-    env = gymnasium.make("HalfCheetah-source")
-    p = CEDGEPlanner(prior, es, cfg.guidance, env.action_space, seed=3)
-    env.close()
+    p, src, _ = smoke_planner(str(d / "run"))
     return p, d, src
 
 

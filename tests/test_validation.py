@@ -7,18 +7,16 @@ import dataclasses
 import json
 import os
 
-import gymnasium
 import pytest
 import torch
 
 import train
 from cedge_agent import CEDGEPlanner
 from cedge_agent import diffusion as diffusion_module
-from cedge_agent.config import make_config
 from cedge_agent.diffusion import TrajectoryPrior, train_prior
 from cedge_agent.energies import train_energies
 from cedge_agent.pipeline import RunSpec, apply_overrides, resolve_config
-from test_cedge_helpers import one_thread, rollout_dataset
+from test_cedge_helpers import one_thread, rollout_dataset, smoke_planner
 
 _threads = pytest.fixture(scope="module", autouse=True)(one_thread)
 
@@ -72,14 +70,8 @@ def test_print_config_and_cli_numbers_are_validated(capsys):
 @pytest.fixture(scope="module")
 def saved_planner(tmp_path_factory):
     d = tmp_path_factory.mktemp("validation")
-    src = rollout_dataset(n_episodes=3, ep_len=40, seed=0)
-    trg = rollout_dataset(n_episodes=2, ep_len=40, seed=10)
-    cfg = make_config("smoke", "HalfCheetah")
-    prior = train_prior(src, cfg, str(d / "run"), progress=False)
-    es = train_energies(src, trg, prior, cfg, str(d / "run"), progress=False)
-    env = gymnasium.make("HalfCheetah-source")
-    CEDGEPlanner(prior, es, cfg.guidance, env.action_space, seed=3).save(str(d / "planner"))
-    env.close()
+    planner, src, cfg = smoke_planner(str(d / "run"))
+    planner.save(str(d / "planner"))
     return d, src, cfg
 
 

@@ -35,7 +35,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from cedge_agent.baselines.td3bc import TD3Family, export_td3
+from cedge_agent.baselines.td3bc import TD3Family, export_td3, td3_checks
 from cedge_agent.offline_rl import LearnerConfig, train_offline
 
 LOSS_NAMES = ("vae_loss", "critic_loss", "actor_loss", "mask_ratio", "neg_log_beta")
@@ -75,10 +75,8 @@ class BOSAConfig(LearnerConfig):
 
     def __post_init__(self) -> None:
         self.check({
-            "hidden_dim": 0 < self.hidden_dim <= 8192, "vae_hidden": 0 < self.vae_hidden <= 8192,
-            "actor_lr": self.actor_lr > 0, "critic_lr": self.critic_lr > 0, "vae_lr": self.vae_lr > 0,
-            "gamma": 0 <= self.gamma <= 1, "tau": 0 < self.tau <= 1, "policy_freq": self.policy_freq >= 1,
-            "policy_noise": self.policy_noise >= 0, "noise_clip": self.noise_clip >= 0, "vae_beta": self.vae_beta > 0,
+            **td3_checks(self), "vae_hidden": 0 < self.vae_hidden <= 8192, "vae_lr": self.vae_lr > 0,
+            "vae_beta": self.vae_beta > 0,
             "ensemble": 1 <= self.ensemble <= 64, "vae_steps": 0 <= self.vae_steps < self.max_steps,
             "lambda_policy": self.lambda_policy >= 0, "eps_dyna": self.eps_dyna > 0,
             "conservation_coef": self.conservation_coef >= 0, "num_samples": 1 <= self.num_samples <= 1000,

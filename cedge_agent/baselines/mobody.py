@@ -35,7 +35,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from cedge_agent.baselines.td3bc import TD3Family, export_td3
+from cedge_agent.baselines.td3bc import TD3Family, export_td3, td3_checks
 from cedge_agent.offline_rl import LearnerConfig, mlp, train_offline
 
 LOSS_NAMES = ("model_loss", "critic_loss", "actor_loss", "bc_loss", "rollout_rows")
@@ -77,10 +77,8 @@ class MOBODYConfig(LearnerConfig):
 
     def __post_init__(self) -> None:
         self.check({
-            "hidden_dim": 0 < self.hidden_dim <= 8192, "latent_dim": 0 < self.latent_dim <= 8192,
-            "actor_lr": self.actor_lr > 0, "critic_lr": self.critic_lr > 0, "model_lr": self.model_lr > 0,
-            "gamma": 0 <= self.gamma <= 1, "tau": 0 < self.tau <= 1, "policy_freq": self.policy_freq >= 1,
-            "policy_noise": self.policy_noise >= 0, "noise_clip": self.noise_clip >= 0, "alpha": self.alpha >= 0,
+            **td3_checks(self), "latent_dim": 0 < self.latent_dim <= 8192, "model_lr": self.model_lr > 0,
+            "alpha": self.alpha >= 0,
             "bc_weight": self.bc_weight >= 0, "q_temperature": self.q_temperature > 0,
             "model_steps": 0 <= self.model_steps < self.max_steps, "rollout_every": self.rollout_every >= 1,
             "rollout_starts": 1 <= self.rollout_starts <= 1_000_000, "rollout_horizon": 1 <= self.rollout_horizon <= 100,

@@ -63,12 +63,17 @@ class TD3BCConfig(LearnerConfig):
     seed: int = 0
 
     def __post_init__(self) -> None:
-        self.check({
-            "hidden_dim": 0 < self.hidden_dim <= 8192, "actor_lr": self.actor_lr > 0, "critic_lr": self.critic_lr > 0,
-            "gamma": 0 <= self.gamma <= 1, "tau": 0 < self.tau <= 1, "alpha": self.alpha >= 0,
-            "policy_noise": self.policy_noise >= 0, "noise_clip": self.noise_clip >= 0, "policy_freq": self.policy_freq >= 1,
-            "matmul_dtype": self.matmul_dtype in ("float32", "bfloat16"),
-        })
+        self.check({**td3_checks(self), "alpha": self.alpha >= 0,
+                    "matmul_dtype": self.matmul_dtype in ("float32", "bfloat16")})
+
+
+def td3_checks(c) -> dict[str, bool]:
+    """The checks of the TD3 fields every TD3-family config has (TD3-BC, BOSA, MOBODY)."""
+    return {
+        "hidden_dim": 0 < c.hidden_dim <= 8192, "actor_lr": c.actor_lr > 0, "critic_lr": c.critic_lr > 0,
+        "gamma": 0 <= c.gamma <= 1, "tau": 0 < c.tau <= 1, "policy_noise": c.policy_noise >= 0,
+        "noise_clip": c.noise_clip >= 0, "policy_freq": c.policy_freq >= 1,
+    }
 
 
 class DeterministicActor(nn.Module):
