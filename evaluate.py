@@ -20,7 +20,7 @@ import sys
 def _evaluate(args) -> int:
     import torch
 
-    from cedge_agent.pipeline import check_agent_fits, check_device, load_agent
+    from cedge_agent.pipeline import agent_stage_of, check_agent_fits, check_device, load_agent
     from cedge_agent.runs import absolute_outputs, exclusive_run, read_record
     from odrl_envs.tasks import resolve_task_id
 
@@ -32,8 +32,8 @@ def _evaluate(args) -> int:
     if args.run:
         record = read_record(args.run)
         stages = record["stages"]
-        agent_stage = next((s for s in ("planner", "iql", "td3bc", "bosa", "mobody") if stages.get(s, {}).get("status") == "done"), None)
-        if agent_stage is None:
+        agent_stage = agent_stage_of(record["spec"].get("method", ""))
+        if stages.get(agent_stage, {}).get("status") != "done":
             raise ValueError(f"{args.run}: no trained agent yet (stages done: "
                              f"{[s for s, v in stages.items() if v.get('status') == 'done']}); resume train.py")
         model_path = absolute_outputs(os.path.abspath(args.run), stages[agent_stage]["outputs"])["agent"]
@@ -55,7 +55,9 @@ def _evaluate(args) -> int:
         raise ValueError(f"--out {out_dir} is a file; results go to a directory (results.json, results.csv)")
     agent = load_agent(model_path, device=device)
     check_agent_fits(agent, task, cross_task=args.cross_task)
-    with exclusive_run(run_dir, "evaluate.py") if run_dir else contextlib.nullcontext():
+    # a read-only run (a shared or committed one, results going to --out) is evaluated without its lock
+    lockable = run_dir is not None and os.access(run_dir, os.W_OK)
+    with exclusive_run(run_dir, "evaluate.py") if lockable else contextlib.nullcontext():
         result = evaluate(agent, task, episodes=args.episodes, seeds=args.seeds, n_envs=args.n_envs,
                           deterministic=not args.stochastic)
         result.extra = {"label": label, "agent": model_path}

@@ -78,13 +78,13 @@ class IQLConfig(LearnerConfig):
     checkpoint_every: int = 50_000
     seed: int = 0
 
-    def __post_init__(self) -> None:
-        self.check({
+    def checks(self) -> dict[str, bool]:
+        return {
             "hidden_dim": 0 < self.hidden_dim <= 8192, "lr": self.lr > 0, "gamma": 0 <= self.gamma <= 1,
             "tau": 0 < self.tau <= 1, "expectile": 0 < self.expectile < 1, "temperature": self.temperature >= 0,
             "max_adv_weight": self.max_adv_weight > 0, "log_std_min": self.log_std_min < self.log_std_max,
             "matmul_dtype": self.matmul_dtype in ("float32", "bfloat16"),
-        })
+        }
 
 
 IQL_PRESETS: dict[str, IQLConfig] = {

@@ -111,8 +111,8 @@ def episode_return_scale(data: Mapping[str, np.ndarray]) -> float:
     r = np.asarray(data["rewards"], np.float64).reshape(-1)
     timeouts = data.get("timeouts", np.zeros_like(r, dtype=bool))
     returns = [r[a:b].sum() for a, b in episode_bounds(data["terminals"], timeouts)]
-    spread = max(returns) - min(returns)
-    if len(returns) < 2 or spread <= 0:
+    spread = max(returns) - min(returns) if len(returns) >= 2 else 0.0
+    if spread <= 0:
         raise ValueError(
             "episode_return_scale: need at least two episodes with different returns; "
             f"got {len(returns)} episode(s)"
@@ -157,10 +157,10 @@ class MixedSampler:
 # The learners' configs: JSON round trip and the checks of what the run loop reads
 # --------------------------------------------------------------------------------------------------
 class LearnerConfig:
-    """Mixin of every learner's frozen config dataclass. ``check(own)`` refuses, naming them, the
-    fields whose own checks fail, together with the run loop's fields (batch_size, max_steps,
-    action_clip_eps, obs_std_min, eval_every, eval_episodes, log_every, checkpoint_every) and any
-    non-finite float."""
+    """Mixin of every learner's frozen config dataclass. Its ``__post_init__`` refuses, naming them,
+    fields of another type than their default's, non-finite floats, and the fields whose checks fail:
+    the run loop's (batch_size, max_steps, action_clip_eps, obs_std_min, eval_every, eval_episodes,
+    log_every, checkpoint_every, seed) and the algorithm's own (``checks()``)."""
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), sort_keys=True)
@@ -169,18 +169,35 @@ class LearnerConfig:
     def from_json(cls, text: str):
         return cls(**json.loads(text))
 
-    def check(self, own: Mapping[str, bool]) -> None:
+    def checks(self) -> dict[str, bool]:
+        """The algorithm's own field checks (name -> holds), run after the type checks."""
+        return {}
+
+    def __post_init__(self) -> None:
         check_fields(self, {})  # every float finite
+        wrong = [f"{f.name}={getattr(self, f.name)!r} (expected {type(f.default).__name__})"
+                 for f in dataclasses.fields(self) if not _of_type(getattr(self, f.name), type(f.default))]
+        if wrong:  # before the range checks, which a string or a bool would pass or crash
+            raise ValueError(f"{type(self).__name__}: wrong type for {', '.join(wrong)}")
         loop = {
             "batch_size": self.batch_size > 0, "max_steps": self.max_steps > 0,
             "action_clip_eps": 0 < self.action_clip_eps < 1, "obs_std_min": self.obs_std_min > 0,
             "eval_every": self.eval_every >= 0, "eval_episodes": self.eval_episodes > 0,
-            "log_every": self.log_every > 0, "checkpoint_every": self.checkpoint_every > 0,
+            "log_every": self.log_every > 0, "checkpoint_every": self.checkpoint_every > 0, "seed": self.seed >= 0,
         }
-        bad = [k for k, ok in {**loop, **own}.items() if not ok]
+        bad = [k for k, ok in {**loop, **self.checks()}.items() if not ok]
         if bad:
             raise ValueError(f"{type(self).__name__}: invalid {', '.join(f'{k}={getattr(self, k)!r}' for k in bad)}; "
                              "see the field comments for the valid ranges")
+
+
+def _of_type(value: Any, kind: type) -> bool:
+    """A config value of its field's default type: bools are not ints, ints are fine for floats."""
+    if kind is bool or isinstance(value, bool):
+        return kind is bool and isinstance(value, bool)
+    if kind is float:
+        return isinstance(value, (int, float))
+    return isinstance(value, kind)
 
 
 # --------------------------------------------------------------------------------------------------

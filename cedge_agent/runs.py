@@ -61,11 +61,9 @@ def read_record(run_dir: str) -> dict:
         raise ValueError(f"{run_dir} is a file, not a run directory")
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{run_dir} is not a run directory (no {RUN_FILE}); train one with train.py")
-    try:
-        with open(path, encoding="utf-8") as f:
-            record = json.load(f)
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ValueError(f"{path}: not valid JSON ({exc}); the run record is damaged") from None
+    from cedge_agent.checkpoints import load_json
+
+    record = load_json(path)
     if not (isinstance(record, dict) and isinstance(record.get("spec"), dict) and isinstance(record.get("stages"), dict)):
         raise ValueError(f"{path}: not a run record (needs 'spec' and 'stages'); the file is damaged")
     return record
@@ -129,14 +127,9 @@ class Run:
                 )
             self.record = record
         else:
-            try:
-                os.makedirs(self.dir, exist_ok=True)
-                probe = os.path.join(self.dir, f".writable-{os.getpid()}")
-                open(probe, "w").close()
-                os.remove(probe)
-            except OSError as exc:
-                raise ValueError(f"run directory {self.dir} cannot be written ({exc.strerror}); choose another "
-                                 "--run-dir") from None
+            from odrl_envs.atomic import check_writable_dir
+
+            check_writable_dir(self.dir, "run directory", "choose another --run-dir")
             self.record = {
                 "spec": spec,
                 "label": label,

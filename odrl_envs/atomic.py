@@ -10,6 +10,12 @@ from collections.abc import Callable
 from typing import Any
 
 
+def _current_umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def atomic_write(path: str | os.PathLike, write: Callable[[str], None]) -> str:
     """Call `write(tmp_path)` to produce the file, then rename it to `path`; returns `path`."""
     path = os.fspath(path)
@@ -18,6 +24,7 @@ def atomic_write(path: str | os.PathLike, write: Callable[[str], None]) -> str:
     # a unique name per call: concurrent writers of one path (threads or processes) never share it
     fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=".tmp", dir=directory)
     os.close(fd)
+    os.chmod(tmp, 0o666 & ~_current_umask())  # mkstemp makes 0600; the file gets the mode open() would give it
     try:
         write(tmp)
         with open(tmp, "rb") as f:  # the data reach the disk before the name does

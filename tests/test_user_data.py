@@ -71,7 +71,7 @@ def test_two_processes_needing_one_missing_dataset_build_it_once(tmp_path):
     assert len(list(tmp_path.rglob("*.hdf5"))) == 1
 
 
-def test_target_qualities_random_medium_expert_on_small_budgets(tmp_path, monkeypatch):
+def test_target_qualities_random_medium_expert_on_small_budgets(tmp_path, monkeypatch, capsys):
     from odrl_envs import collect, datasets
 
     monkeypatch.setenv("ODRL_DATA_DIR", str(tmp_path))
@@ -79,7 +79,7 @@ def test_target_qualities_random_medium_expert_on_small_budgets(tmp_path, monkey
     for quality, ft in (("random", None), ("medium", 0), ("expert", 300)):
         ds = datasets.load("Hopper-gravity-0.5", kind="target", n_transitions=300, finetune_steps=ft, quality=quality,
                            progress=False)
-        assert ds.metadata["quality"] == quality or (quality == "medium" and ds.metadata["quality"] == "medium")
+        assert ds.metadata["quality"] == quality
         scores[quality] = ds.metadata["normalized_score"]
     assert scores["random"] < scores["medium"]  # uniform actions fall at once
     files = sorted(p.name for p in (tmp_path / "target").glob("*.hdf5"))
@@ -92,5 +92,7 @@ def test_target_qualities_random_medium_expert_on_small_budgets(tmp_path, monkey
     np.testing.assert_array_equal(datasets.read_dataset(str(out))["actions"],
                                   datasets.load("Hopper-gravity-0.5", kind="target", n_transitions=300,
                                                 quality="random")["actions"])
+    capsys.readouterr()
     assert train.main(["--task", "Hopper-gravity-0.5", "--method", "iql", "--preset", "smoke", "--target-quality",
                        "random", "--print-config"]) == 0
+    assert json.loads(capsys.readouterr().out)["data"]["target_quality"] == "random"

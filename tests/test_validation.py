@@ -43,11 +43,29 @@ _threads = pytest.fixture(scope="module", autouse=True)(one_thread)
     ("synthetic.keep_domain=nan", "keep_domain"),
     ("reward.steps=0", "steps"),
     ("data.source_transitions=0", "source_transitions"),
+    ("iql.hidden_dim=32.5", "hidden_dim"),
+    ("iql.seed=-1", "seed"),
+    ("td3bc.policy_freq=0", "policy_freq"),
+    ("td3bc.batch_size=0", "batch_size"),
+    ("bosa.ensemble=0", "ensemble"),
+    ("mobody.rollout_horizon=0", "rollout_horizon"),
 ])
 def test_bad_settings_are_refused_naming_the_field(override, field):
     config = resolve_config(RunSpec(task="HalfCheetah-gravity-0.5", method="cedge-planner", preset="smoke"))
     with pytest.raises(ValueError, match=rf"override '{override.split('=')[0]}'.*{field}"):
         apply_overrides(config, [override])
+
+
+@pytest.mark.parametrize("section, values", [
+    ("iql", {"hidden_dim": 32.5}), ("iql", {"batch_size": True}), ("iql", {"compile": "no"}),
+    ("td3bc", {"max_steps": 1.5}), ("bosa", {"hidden_dim": "256"}), ("mobody", {"policy_freq": 1.5}),
+])
+def test_learner_config_files_with_wrong_types_are_refused(section, values, tmp_path):
+    from cedge_agent.pipeline import apply_config_dict
+
+    config = resolve_config(RunSpec(task="HalfCheetah-gravity-0.5", method="iql", preset="smoke"))
+    with pytest.raises(ValueError, match=f"wrong type for {next(iter(values))}"):
+        apply_config_dict(config, {section: values}, "test.json")
 
 
 def test_a_robot_that_contradicts_the_task_is_refused():
@@ -216,9 +234,15 @@ def test_training_scalars_are_mirrored_to_tensorboard(tmp_path):
     from cedge_agent.iql import IQLConfig, train_iql
     from test_iql import bandit
 
+    import shutil
+
     cfg = IQLConfig(hidden_dim=16, batch_size=32, max_steps=30, log_every=10, checkpoint_every=10, eval_every=0)
     train_iql([bandit(200, 0)], tmp_path, cfg, progress=False, export=False, stop_at_step=20)
-    train_iql([bandit(200, 0)], tmp_path, cfg, progress=False, export=False)  # resumed: no duplicate steps
+    shutil.copy(tmp_path / "checkpoint.pt", tmp_path / "at20.pt")
+    train_iql([bandit(200, 0)], tmp_path, cfg, progress=False, export=False)  # logs step 30
+    # as if the run had died after logging step 30 but before its checkpoint: back to step 20
+    shutil.copy(tmp_path / "at20.pt", tmp_path / "checkpoint.pt")
+    train_iql([bandit(200, 0)], tmp_path, cfg, progress=False, export=False)  # resumed: the old step 30 purged
     acc = EventAccumulator(str(tmp_path / "tb"))
     acc.Reload()
     assert {"iql/q_loss", "iql/v_loss", "iql/actor_loss"} <= set(acc.Tags()["scalars"])
@@ -226,3 +250,14 @@ def test_training_scalars_are_mirrored_to_tensorboard(tmp_path):
     assert [e.step for e in events] == [10, 20, 30]
     rows = list(np.genfromtxt(tmp_path / "log.csv", delimiter=",", names=True))
     assert [float(e.value) for e in events] == pytest.approx([float(r["q_loss"]) for r in rows], rel=1e-6)
+
+
+def test_atomic_writes_give_files_the_mode_open_would(tmp_path):
+    from odrl_envs.atomic import atomic_write_text
+
+    mask = os.umask(0o022)
+    try:
+        path = atomic_write_text(str(tmp_path / "shared.json"), "{}")
+    finally:
+        os.umask(mask)
+    assert os.stat(path).st_mode & 0o777 == 0o666 & ~0o022  # readable by others, as a shared cache must be

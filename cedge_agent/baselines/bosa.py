@@ -73,15 +73,15 @@ class BOSAConfig(LearnerConfig):
     checkpoint_every: int = 50_000
     seed: int = 0
 
-    def __post_init__(self) -> None:
-        self.check({
+    def checks(self) -> dict[str, bool]:
+        return {
             **td3_checks(self), "vae_hidden": 0 < self.vae_hidden <= 8192, "vae_lr": self.vae_lr > 0,
             "vae_beta": self.vae_beta > 0,
             "ensemble": 1 <= self.ensemble <= 64, "vae_steps": 0 <= self.vae_steps < self.max_steps,
             "lambda_policy": self.lambda_policy >= 0, "eps_dyna": self.eps_dyna > 0,
             "conservation_coef": self.conservation_coef >= 0, "num_samples": 1 <= self.num_samples <= 1000,
             "matmul_dtype": self.matmul_dtype in ("float32", "bfloat16"),
-        })
+        }
 
 
 # --------------------------------------------------------------------------------------------------
@@ -233,6 +233,9 @@ class BOSA(TD3Family):
             self.vae_optimizer.step()
             self._last[0] = loss.detach()
         else:
+            if self.vae_policy.encoder.weights[0].requires_grad:  # pre-training is over: no VAE gradients
+                self.vae_policy.requires_grad_(False)            # (the actor's still flow through its inputs)
+                self.vae_dyna.requires_grad_(False)
             critic, mask_ratio = self.critic_loss(batch, self.smoothing_noise(batch.shape[0]))
             self.critic_optimizer.zero_grad(set_to_none=True)
             critic.backward()
@@ -241,7 +244,7 @@ class BOSA(TD3Family):
             if (self.step + 1) % c.policy_freq == 0:
                 actor, neg_log_beta = self.actor_loss(batch)
                 self.actor_optimizer.zero_grad(set_to_none=True)
-                actor.backward()  # reaches the critic's and VAE's grads too; their next steps zero them
+                actor.backward()  # reaches the critic's grads too; its next step zeroes them
                 self.actor_optimizer.step()
                 self.soft_update_targets()
                 self._last[2], self._last[4] = actor.detach(), neg_log_beta

@@ -98,9 +98,12 @@ def train_classifiers(source: Mapping[str, np.ndarray], target: Mapping[str, np.
     log = CsvLog(os.path.join(run_dir, "classifiers_train.csv"), ["step", "loss"], resume_step=start,
                  tag="dara_classifiers")
     bs, acc, n = config.batch_size, torch.zeros((), device=device), 0
+    if start and "acc" in st:  # the loss window open at the checkpoint, so the next logged mean is an uninterrupted run's
+        acc, n = st["acc"].to(device), int(st["n"])
 
     def noisy(batch: tuple[torch.Tensor, ...], idx: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        return tuple(t[idx] + config.noise_std * torch.randn(t[idx].shape, generator=gen, device=device) for t in batch)
+        rows = [t[idx] for t in batch]
+        return tuple(r + config.noise_std * torch.randn(r.shape, generator=gen, device=device) for r in rows)
 
     for step in tqdm(range(start, config.steps), initial=start, total=config.steps, desc="DARA classifiers",
                      disable=not progress):
@@ -122,7 +125,7 @@ def train_classifiers(source: Mapping[str, np.ndarray], target: Mapping[str, np.
             n = 0
         if done % config.ckpt_every == 0 or done == config.steps:
             save_training_state(ckpt, {"ident": ident, "step": done, "model": clf.state_dict(), "opt": opt.state_dict(),
-                                       "gen": gen.get_state()})
+                                       "gen": gen.get_state(), "acc": acc.detach().clone(), "n": n})
     log.close()
     save_tensors(os.path.join(run_dir, CLASSIFIER_TENSORS), clf.state_dict())
     save_json(os.path.join(run_dir, CLASSIFIER_JSON), {"kind": "dara-classifiers", "config": dataclasses.asdict(config),

@@ -75,15 +75,15 @@ class MOBODYConfig(LearnerConfig):
     checkpoint_every: int = 50_000
     seed: int = 0
 
-    def __post_init__(self) -> None:
-        self.check({
+    def checks(self) -> dict[str, bool]:
+        return {
             **td3_checks(self), "latent_dim": 0 < self.latent_dim <= 8192, "model_lr": self.model_lr > 0,
             "alpha": self.alpha >= 0,
             "bc_weight": self.bc_weight >= 0, "q_temperature": self.q_temperature > 0,
             "model_steps": 0 <= self.model_steps < self.max_steps, "rollout_every": self.rollout_every >= 1,
             "rollout_starts": 1 <= self.rollout_starts <= 1_000_000, "rollout_horizon": 1 <= self.rollout_horizon <= 100,
             "rollout_noise": self.rollout_noise >= 0, "rollout_buffer": 1 <= self.rollout_buffer <= 10_000_000,
-        })
+        }
 
 
 class DomainDynamics(nn.Module):

@@ -62,9 +62,8 @@ class TD3BCConfig(LearnerConfig):
     checkpoint_every: int = 50_000
     seed: int = 0
 
-    def __post_init__(self) -> None:
-        self.check({**td3_checks(self), "alpha": self.alpha >= 0,
-                    "matmul_dtype": self.matmul_dtype in ("float32", "bfloat16")})
+    def checks(self) -> dict[str, bool]:
+        return {**td3_checks(self), "alpha": self.alpha >= 0, "matmul_dtype": self.matmul_dtype in ("float32", "bfloat16")}
 
 
 def td3_checks(c) -> dict[str, bool]:
