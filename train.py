@@ -168,6 +168,7 @@ def main(argv=None) -> int:
         import torch
 
         torch.set_num_threads(args.threads)
+        torch.set_flush_denormal(True)  # weight decay leaves many weights denormal; on CPU they cost ~10x per matmul
     if args.tasks or args.methods or args.seeds:
         try:
             code = run_grid_cli(args)

@@ -8,12 +8,15 @@ prints: the mean per-transition RMSE of s' against the true target simulator (ra
 more target-like), the mean domain energy E1 at k = 0 (lower = classified more target-like), the
 mean predicted segment return J = -E2, and the mean |a| (saturated actions signal a runaway drift).
 It also prints the dynamics error of the segments the synthetic-data filter keeps (lowest domain
-energy, then lowest return energy; --keep-domain / --keep-return). The last row is source data
-replayed in the target world when --source N is given (the target's dynamics gap).
+energy, then lowest return energy; --keep-domain / --keep-return), with energies trained with a
+dynamics model also of those kept by the dynamics energy E4 in stage 1 ("filt_E4"), and the RMSE
+against the SOURCE simulator ("src_rmse": samples nearer the target world than the source world
+have dyn_rmse < src_rmse). The last row is source data replayed in the target world when --source
+N is given (the target's dynamics gap).
 Settings: "TERMS@SCALE/CLIP[:KEY=VALUE,...]" with TERMS none/all/domain/return/policy, CLIP a number
 or none, and the keys form (score/mean/x0), norm (0/1: per-term gradient normalization), stop
-(unguided last steps), skip (unguided noisiest steps), temp (temperature); e.g. "all@1/1" (the
-paper's form), "all@0.1/0.05:form=x0,norm=1,stop=2".
+(unguided last steps), skip (unguided noisiest steps), temp (temperature), pull (the dynamics
+pull alpha); e.g. "all@1/1" (the paper's form), "all@0.1/0.05:form=x0,norm=1,stop=2", "none@0/1:pull=0.15".
 """
 
 from __future__ import annotations
@@ -28,7 +31,8 @@ import torch
 from cedge_agent.config import GuidanceConfig
 from cedge_agent.diffusion import TrajectoryPrior
 from cedge_agent.energies import EnergySet
-from cedge_agent.prior_quality import replayed_gap
+from cedge_agent.config import robot_of
+from cedge_agent.prior_quality import replayed_gap, source_task
 from cedge_agent.sampler import GuidedSampler
 from cedge_agent.synthetic import dynamics_error, segments_to_transitions, two_stage_filter
 
@@ -36,7 +40,8 @@ DEFAULT_SETTINGS = ["none@0/1", "all@1/1", "all@0.1/1", "all@0.1/0.1",
                     "all@0.3/1:form=mean", "all@0.1/0.05:form=x0,norm=1", "all@0.03/0.05:form=x0,norm=1",
                     "domain@0.03/0.05:form=x0,norm=1", "all@0.03/0.05:form=x0,norm=1,stop=2,skip=5"]
 _KEYS = {"form": ("form", str), "norm": ("normalize_terms", lambda v: v in ("1", "true")),
-         "stop": ("stop_grad_steps", int), "skip": ("skip_noisiest", int), "temp": ("temperature", float)}
+         "stop": ("stop_grad_steps", int), "skip": ("skip_noisiest", int), "temp": ("temperature", float),
+         "pull": ("dynamics_pull", float)}
 
 
 def parse_setting(text: str, base: GuidanceConfig) -> GuidanceConfig:
@@ -88,8 +93,10 @@ def main() -> None:
     base = GuidanceConfig(dtype=args.dtype, policy_state_grad=args.policy_state_grad, temperature=args.temperature)
     print(f"task={args.task} prior H={prior.horizon} segments={args.segments} dtype={args.dtype} "
           f"temperature={args.temperature} policy_state_grad={args.policy_state_grad}")
-    print(f"{'setting':44s} {'dyn_rmse':>9s} {'filtered':>9s} {'E1_domain':>10s} {'J_return':>9s} {'mean|a|':>8s} "
-          f"{'seconds':>8s}")
+    has_e4 = energies.dynamics is not None
+    print(f"{'setting':44s} {'dyn_rmse':>9s} {'filtered':>9s} {'filt_E4':>8s} {'src_rmse':>9s} {'E1_domain':>10s} "
+          f"{'J_return':>9s} {'E4_dyn':>9s} {'mean|a|':>8s} {'seconds':>8s}")
+    source_world = source_task(robot_of(args.task))
     for text in args.settings:
         g = parse_setting(text, base)
         sampler = GuidedSampler.from_models(prior, energies, g)
@@ -102,8 +109,15 @@ def main() -> None:
         err = dynamics_error(args.task, segments_to_transitions(obs, act), seed=args.seed)
         kept = two_stage_filter(e["domain"].numpy(), e["return"].numpy(), args.keep_domain, args.keep_return)
         err_f = dynamics_error(args.task, segments_to_transitions(obs[kept], act[kept]), seed=args.seed)
-        print(f"{text:44s} {err['mean_rmse']:9.3f} {err_f['mean_rmse']:9.3f} {e['domain'].mean().item():10.3f} "
-              f"{-e['return'].mean().item():9.3f} {np.abs(act).mean():8.3f} {dt:8.1f}", flush=True)
+        err_s = dynamics_error(source_world, segments_to_transitions(obs, act), seed=args.seed)
+        e4, f4 = float("nan"), float("nan")
+        if has_e4:
+            e4 = e["dynamics"].mean().item()
+            kept4 = two_stage_filter(e["dynamics"].numpy(), e["return"].numpy(), args.keep_domain, args.keep_return)
+            f4 = dynamics_error(args.task, segments_to_transitions(obs[kept4], act[kept4]), seed=args.seed)["mean_rmse"]
+        print(f"{text:44s} {err['mean_rmse']:9.3f} {err_f['mean_rmse']:9.3f} {f4:8.3f} {err_s['mean_rmse']:9.3f} "
+              f"{e['domain'].mean().item():10.3f} {-e['return'].mean().item():9.3f} {e4:9.1f} {np.abs(act).mean():8.3f} "
+              f"{dt:8.1f}", flush=True)
     if args.source:
         from odrl_envs import datasets
 

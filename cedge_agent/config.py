@@ -132,9 +132,17 @@ class EnergyConfig:
     # sampling) with k / T as an input, as the return energy is, so that guidance at x_k asks them
     # about the distribution they saw; False: clean transitions (the paper's), level ignored.
     domain_noise: bool = False
+    # Also train a target dynamics model s' = f(s, a, domain) on source + target transitions (one
+    # network, the domain as an input, so the 5,000 target transitions correct what the source data
+    # teach), for the dynamics pull of guidance (GuidanceConfig.dynamics_pull) and the dynamics
+    # energy E4 = sum_t ||(s'_t - f(s_t, a_t)) / sigma||^2 / 2 (sigma: its per-dim target residual RMS).
+    dynamics: bool = False
+    dynamics_hidden: int = 512  # three hidden layers
+    dynamics_batch_size: int = 256  # per domain
 
     def __post_init__(self) -> None:
         check_fields(self, {
+            "dynamics": boolean, "dynamics_hidden": integer(1, 8192), "dynamics_batch_size": integer(1, 65_536),
             "hidden": integer(1, 4096), "return_kernel_size": integer(1, 31),
             "return_base_channels": optional(integer(1, 512)), "gamma": number(0, 1), "return_target": one_of("segment", "rtg"),
             "lr": number(0, 1, lo_open=True), "weight_decay": number(0, 10), "batch_size": integer(2, 65_536),
@@ -148,7 +156,8 @@ class EnergyConfig:
 
 # EnergyConfig fields added later, at their "as before" values: left out of the config's JSON, the
 # energies' metadata and their resume identity, so artifacts made before them keep their hashes
-ENERGY_LATER_DEFAULTS: dict[str, Any] = {"return_base_channels": None, "domain_noise": False}
+ENERGY_LATER_DEFAULTS: dict[str, Any] = {"return_base_channels": None, "domain_noise": False, "dynamics": False,
+                                         "dynamics_hidden": 512, "dynamics_batch_size": 256}
 
 
 def energy_dict(config: EnergyConfig) -> dict[str, Any]:
@@ -179,6 +188,13 @@ class GuidanceConfig:
     weights l_i, so rho is a displacement size, not an energy-unit product. No guidance is applied
     at the ``skip_noisiest`` noisiest steps nor at the last ``stop_grad_steps`` steps
     (Diffuser's t_stopgrad).
+
+    ``dynamics_pull`` (alpha, needs energies trained with ``energy.dynamics``) acts at every step
+    on the clean estimate, after the terms above: x0~[t+1, s] += alpha (f(x0~[t]) - x0~[t+1, s]),
+    the x0-form gradient step of sum_t ||s'_t - f(s_t, a_t)||^2 / 2 with the target dynamics model
+    f held fixed (no gradient through its inputs: through them the step is ill-conditioned and,
+    measured, raises the energy it descends). It corrects the prior's own physics error as well as
+    the source-target shift, which E1 (a density ratio) cannot; 0 = off (the paper's guidance).
     """
 
     use_domain: bool = True
@@ -206,6 +222,7 @@ class GuidanceConfig:
     # torch.compile the denoiser call and the guidance gradient (inductor fuses the elementwise work
     # that dominates on CPU); compiles once per batch size; eager with a warning if it fails
     compile: bool = False
+    dynamics_pull: float = 0.0
 
     def __post_init__(self) -> None:
         weight = number(0, 1e6)
@@ -215,7 +232,7 @@ class GuidanceConfig:
             "guidance_clip": optional(number(0, 1e6, lo_open=True)), "form": one_of("score", "mean", "x0"),
             "normalize_terms": boolean, "stop_grad_steps": integer(0, 1000), "skip_noisiest": integer(0, 1000),
             "temperature": number(0, 10), "policy_state_grad": boolean,
-            "n_candidates": integer(1, 4096), "dtype": DTYPE, "compile": boolean,
+            "n_candidates": integer(1, 4096), "dtype": DTYPE, "compile": boolean, "dynamics_pull": number(0, 1),
         })
 
     @classmethod

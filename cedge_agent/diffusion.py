@@ -259,6 +259,7 @@ def train_prior(
     ``run_dir/prior_ckpt.pt`` every ``ckpt_every`` steps, and ``run_dir/config.json``.
     With ``resume`` an existing checkpoint for the same config and data continues where it stopped.
     """
+    torch.set_flush_denormal(True)  # weight decay leaves many weights denormal; on CPU they cost ~10x per matmul
     pc = config.prior
     device = torch.device(device)
     if not isinstance(source, SegmentDataset):

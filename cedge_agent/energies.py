@@ -15,6 +15,12 @@ energies (B,); lower is better. Guidance uses h = -grad_x E.
   segment's first step to its episode's end) from the noised segment tau_k and k. Trained on
   32 source + 32 target segments per step, k ~ U{0..T} (k = 0 clean), first state inpainted as in
   sampling; the target is standardized and E2 is reported back in reward units.
+- Dynamics E4(tau) = sum_{t<H-1} ||(s_{t+1} - f(s_t, a_t)) / sigma||^2 / 2 (only with
+  ``EnergyConfig.dynamics``): f is a target dynamics model trained on source and target
+  transitions with the domain as an input (read at "target"), sigma its per-dimension residual RMS
+  on target transitions. Unlike E1 (a density ratio, blind to the prior's own physics error) it
+  scores how well a segment obeys the target physics as the data show it; guidance uses it through
+  GuidanceConfig.dynamics_pull.
 - Policy E3(tau) = -sum_t log pi(a_t|s_t): a Gaussian behaviour policy fitted to source (s, a) by
   maximum likelihood. (The spec writes sum_t log pi; as an energy to be MINIMIZED the sign must be
   negative so that guidance pulls toward behaviour-like actions, consistent with E2 = -J.)
@@ -119,6 +125,43 @@ class PolicyEnergy(nn.Module):
         return -self.policy.log_prob(s if state_grad else s.detach(), x[..., self.obs_dim :]).float().sum(-1)
 
 
+class TargetDynamics(nn.Module):
+    """s'_d = s + g(s, a, d) on normalized states, d = 0 (source) or 1 (target); E4 reads d = 1.
+
+    ``sigma`` (obs,) is the RMS of the target residuals, an exponential average over training
+    batches, so E4 is a Gaussian negative log-likelihood up to a constant."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 512) -> None:
+        super().__init__()
+        self.obs_dim = obs_dim
+        self.net = mlp(obs_dim + act_dim + 1, hidden, obs_dim, n_hidden=3)
+        self.register_buffer("sigma", torch.ones(obs_dim))
+
+    def predict(self, s: torch.Tensor, a: torch.Tensor, domain: float = 1.0) -> torch.Tensor:
+        """(..., obs), (..., act) -> next states (..., obs) in the world ``domain`` (1 target, 0 source)."""
+        d = torch.full((*s.shape[:-1], 1), float(domain), device=s.device, dtype=s.dtype)
+        return s + self.net(torch.cat([s, a, d], -1)).to(s.dtype)
+
+    def residual(self, x: torch.Tensor) -> torch.Tensor:
+        """x (B, H, obs+act) -> s_{t+1} - f(s_t, a_t) (B, H-1, obs), the model held fixed (no gradient
+        through its inputs)."""
+        od = self.obs_dim
+        with torch.no_grad():
+            pred = self.predict(x[:, :-1, :od].detach(), x[:, :-1, od:].detach())
+        return x[:, 1:, :od] - pred.detach()
+
+    def forward(self, x: torch.Tensor, k: torch.Tensor | None = None) -> torch.Tensor:
+        return 0.5 * (self.residual(x).float() / self.sigma).pow(2).sum((1, 2))
+
+    def loss(self, src: tuple[torch.Tensor, ...], trg: tuple[torch.Tensor, ...]) -> torch.Tensor:
+        """Next-state MSE on source (d = 0) and target (d = 1) transitions; updates sigma from the target rows."""
+        l_src = (self.predict(src[0], src[1], 0.0) - src[2]).float().pow(2).mean()
+        r_trg = (self.predict(trg[0], trg[1], 1.0) - trg[2]).float()
+        with torch.no_grad():
+            self.sigma.mul_(0.99).add_(0.01 * r_trg.pow(2).mean(0).sqrt().clamp_min(1e-4))
+        return l_src + r_trg.pow(2).mean()
+
+
 class EnergySet(nn.Module):
     """The three energies of one target world, tied to the prior they were trained against."""
 
@@ -142,6 +185,7 @@ class EnergySet(nn.Module):
                                 config.return_kernel_size, pc.n_groups, pc.n_timesteps)
         self.policy = PolicyEnergy(self.obs_dim, self.act_dim, config.hidden, config.policy_min_log_std,
                                    config.policy_max_log_std)
+        self.dynamics = TargetDynamics(self.obs_dim, self.act_dim, config.dynamics_hidden) if config.dynamics else None
         self._prior_cfg = dataclasses.asdict(pc)
 
     def metadata(self) -> dict:
@@ -246,9 +290,11 @@ def train_energies(
     ``source``/``target``: D4RL-layout dicts or SegmentDatasets normalized with the prior's
     normalizer. ``prior``: a TrajectoryPrior or the directory it was saved to. ``steps`` overrides
     ``config.energy.steps``. All three energies take one optimizer step per training step.
-    Writes ``run_dir/energies_train.csv`` (step, domain_loss, return_loss, policy_nll),
+    With ``energy.dynamics`` the target dynamics model trains alongside (its own batches).
+    Writes ``run_dir/energies_train.csv`` (step, domain_loss, return_loss, policy_nll[, dynamics_mse]),
     a resumable checkpoint ``run_dir/energies_ckpt.pt`` and the artifact ``run_dir/energies``.
     """
+    torch.set_flush_denormal(True)  # weight decay leaves many weights denormal; on CPU they cost ~10x per matmul
     ec = config.energy
     device = torch.device(device)
     if isinstance(prior, str):
@@ -294,10 +340,10 @@ def train_energies(
         opt.load_state_dict(st["opt"])
         gen.set_state(st["gen"].cpu())
         start = int(st["step"])
-    fields = ["step", "domain_loss", "return_loss", "policy_nll"]
+    fields = ["step", "domain_loss", "return_loss", "policy_nll"] + (["dynamics_mse"] if ec.dynamics else [])
     log = CsvLog(os.path.join(run_dir, "energies_train.csv"), fields, resume_step=start, tag="energies")
     es.train()
-    acc = torch.zeros(3, device=device)
+    acc = torch.zeros(4, device=device)
     n_acc = 0
     bs = ec.batch_size
     bar = tqdm(range(start, total), initial=start, total=total, desc="energies", disable=not progress)
@@ -314,19 +360,25 @@ def train_energies(
         s, a, _ = src.sample_transitions(bs, gen)
         l_pol = -es.policy.policy.log_prob(s, a).mean()
         loss = l_dom + l_ret + l_pol
+        l_dyn = torch.zeros((), device=device)
+        if es.dynamics is not None:
+            db = ec.dynamics_batch_size
+            l_dyn = es.dynamics.loss(src.sample_transitions(db, gen), trg.sample_transitions(db, gen))
+            loss = loss + l_dyn
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        acc += torch.stack([l_dom.detach(), l_ret.detach(), l_pol.detach()])
+        acc += torch.stack([l_dom.detach(), l_ret.detach(), l_pol.detach(), l_dyn.detach()])
         n_acc += 1
         done = step + 1
         if done % ec.log_every == 0 or done == total:
             v = (acc / n_acc).tolist()  # host sync only at logging time
             if not all(math.isfinite(x) for x in v):  # stop before NaN weights reach a checkpoint or the cache
-                raise FloatingPointError(f"energy training: losses (domain, return, policy) are {v} by step {done}; "
-                                         f"lower cedge.energy.lr (now {ec.lr:g})")
-            log.write(step=done, domain_loss=f"{v[0]:.6f}", return_loss=f"{v[1]:.6f}", policy_nll=f"{v[2]:.6f}")
-            bar.set_postfix(dom=f"{v[0]:.3f}", ret=f"{v[1]:.3f}", pol=f"{v[2]:.3f}")
+                raise FloatingPointError(f"energy training: losses (domain, return, policy, dynamics) are {v} by step "
+                                         f"{done}; lower cedge.energy.lr (now {ec.lr:g})")
+            row = {"dynamics_mse": f"{v[3]:.6f}"} if ec.dynamics else {}
+            log.write(step=done, domain_loss=f"{v[0]:.6f}", return_loss=f"{v[1]:.6f}", policy_nll=f"{v[2]:.6f}", **row)
+            bar.set_postfix(dom=f"{v[0]:.3f}", ret=f"{v[1]:.3f}", pol=f"{v[2]:.3f}", **({"dyn": f"{v[3]:.4f}"} if ec.dynamics else {}))
             acc.zero_()
             n_acc = 0
         if done % ec.ckpt_every == 0 or done == total:

@@ -507,6 +507,7 @@ def train_offline(
     stop_at_step: end this call early at that step with a checkpoint (a time-sliced run; a later
         call resumes); the final weights and the export are written only at config.max_steps.
     """
+    torch.set_flush_denormal(True)  # weight decay leaves many weights denormal; on CPU they cost ~10x per matmul
     from tqdm.auto import tqdm
 
     name = algo.NAME

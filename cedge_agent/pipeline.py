@@ -35,7 +35,9 @@ from cedge_agent.baselines.bosa import BOSAConfig
 from cedge_agent.baselines.dara import DARAConfig
 from cedge_agent.baselines.mobody import MOBODYConfig
 from cedge_agent.baselines.td3bc import TD3BCConfig
-from cedge_agent.config import CEDGEConfig, GuidanceConfig, diffuser_guidance, make_config, prior_config_from_dict
+from cedge_agent.config import (
+    ENERGY_LATER_DEFAULTS, CEDGEConfig, GuidanceConfig, diffuser_guidance, make_config, prior_config_from_dict,
+)
 from cedge_agent.iql import IQLConfig
 from cedge_agent.rewards import RewardConfig
 from cedge_agent.runs import Run, sha256_json
@@ -379,7 +381,8 @@ def resolve_config(spec: RunSpec, overrides: list[str] | None = None, config_fil
     else:
         ablation = GuidanceConfig.ablation(spec.guidance)
         g = dataclasses.replace(g, use_domain=ablation.use_domain, use_return=ablation.use_return,
-                                use_policy=ablation.use_policy)
+                                use_policy=ablation.use_policy,
+                                dynamics_pull=0.0 if spec.guidance == "none" else g.dynamics_pull)
     config = dataclasses.replace(config, cedge=dataclasses.replace(config.cedge, guidance=g))
     if config_file:
         config = apply_config_dict(config, load_config_file(config_file), f"--config {config_file}")
@@ -562,8 +565,9 @@ class Pipeline:
         # guidance settings do not change training: leave them out of what the energies record
         train_config = dataclasses.replace(self.config.cedge, guidance=GuidanceConfig())
         energy_key = dataclasses.asdict(train_config.energy)
-        if not energy_key["domain_noise"]:  # the default, as before the field existed: cached sets keep their keys
-            energy_key.pop("domain_noise")
+        for name in ("domain_noise", "dynamics", "dynamics_hidden", "dynamics_batch_size"):
+            if energy_key[name] == ENERGY_LATER_DEFAULTS[name]:  # as before the field existed: cached sets keep their keys
+                energy_key.pop(name)
         key = sha256_json({"energy": energy_key, "prior": prior.content_hash(),
                            "data": [source.metadata["content_sha256"], target.metadata["content_sha256"]],
                            "seed": train_config.seed, "task": self.spec.task})[:16]
@@ -607,7 +611,8 @@ class Pipeline:
 
         source, _ = self.datasets()
         reward_model = RewardModel.load(os.path.join(self.path("reward"), "reward_model.pt"), device=self.device)
-        fns = sampler_fns(self.prior(), self.energies(), self.config.cedge.guidance)
+        fns = sampler_fns(self.prior(), self.energies(), self.config.cedge.guidance,
+                          first_stage=self.config.synthetic.first_stage)
         out_path = self.path("synthetic", "synthetic.hdf5")
         os.makedirs(os.path.dirname(out_path), exist_ok=True)
         _, metadata = generate_synthetic(

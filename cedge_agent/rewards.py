@@ -173,6 +173,7 @@ def train_reward_model(
     a resumable reward_checkpoint.pt every checkpoint_every steps, and reward_model.pt at the end;
     the model also records `holdout_r2` in `model.metrics`.
     """
+    torch.set_flush_denormal(True)  # weight decay leaves many weights denormal; on CPU they cost ~10x per matmul
     from tqdm.auto import tqdm
 
     obs, act, nxt, rew = _stack(datasets)

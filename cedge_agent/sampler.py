@@ -7,7 +7,9 @@ On normalized trajectories x (N, H, obs+act), for k = T..1 (each index once):
 with guidance h = -grad E, E = l1 E1 + l2 E2 + l3 E3 (enabled terms only), entering where
 ``GuidanceConfig.form`` says: added to s (``score``, the paper's form), added to the posterior
 mean as rho sigma_k^2 h (``mean``, classifier guidance), or moving x0_hat by rho h with h taken at
-x0_hat (``x0``). x_T = temperature * z. When ``first_obs`` is given, x[:, 0, :obs] is set to it
+x0_hat (``x0``). x_T = temperature * z. With ``dynamics_pull`` alpha > 0 a target dynamics model f moves the clean
+estimate's next states toward its predictions at every step, x0_hat[t+1, s] += alpha (f(x0_hat[t])
+- x0_hat[t+1, s]), after the x0-form guidance. When ``first_obs`` is given, x[:, 0, :obs] is set to it
 before the first step and after every update (the known entries get no guidance and are excluded
 from the norms).
 
@@ -51,14 +53,19 @@ class GuidedSampler:
         horizon, obs_dim, act_dim: segment layout.
         energies: name -> (weight l_i, E_i). Terms with weight 0 are not used for guidance but are
             still reported by ``sample(return_energies=True)``.
+        dynamics: a TargetDynamics model (``residual(x)`` -> s_{t+1} - f(s_t, a_t)) for
+            ``guidance.dynamics_pull``; required when the pull is on.
         guidance: scale, clip, temperature, dtype.
         device: where sampling runs.
     """
 
     def __init__(self, denoise: DenoiseFn, schedule: CosineSchedule, horizon: int, obs_dim: int, act_dim: int,
                  energies: Mapping[str, tuple[float, EnergyFn]] | None = None,
-                 guidance: GuidanceConfig | None = None, device: str | torch.device = "cpu") -> None:
+                 guidance: GuidanceConfig | None = None, device: str | torch.device = "cpu",
+                 dynamics: "torch.nn.Module | None" = None) -> None:
         self.denoise = denoise
+        # trained weights hold many denormal floats (weight decay): flushed to zero, CPU matmuls run ~10x faster
+        torch.set_flush_denormal(True)
         self.guidance = guidance or GuidanceConfig()
         if self.guidance.dtype not in ("float32", "bfloat16"):
             raise ValueError(f"guidance.dtype must be 'float32' or 'bfloat16', got {self.guidance.dtype!r}")
@@ -77,6 +84,10 @@ class GuidedSampler:
                              "must be >= 0")
         if g.temperature < 0:
             raise ValueError(f"guidance.temperature must be >= 0, got {g.temperature}")
+        self.dynamics = dynamics if g.dynamics_pull > 0 else None
+        if g.dynamics_pull > 0 and dynamics is None:
+            raise ValueError(f"guidance.dynamics_pull={g.dynamics_pull:g} needs energies trained with a dynamics model; "
+                             "retrain them with --set cedge.energy.dynamics=true or set cedge.guidance.dynamics_pull=0")
         T = schedule.n_timesteps
         self.guided_steps = frozenset(k for k in self.steps
                                       if self.active and g.stop_grad_steps < k <= T - g.skip_noisiest)
@@ -101,6 +112,7 @@ class GuidedSampler:
         """Sampler for a trained prior and (optionally) an EnergySet; checks they belong together."""
         g = guidance or GuidanceConfig()
         terms: dict[str, tuple[float, EnergyFn]] = {}
+        dynamics = None
         if energies is not None:
             energies.check_prior(prior)
             terms = {
@@ -109,7 +121,11 @@ class GuidedSampler:
                 "policy": (g.lambda_policy if g.use_policy else 0.0,
                            functools.partial(energies.policy, state_grad=g.policy_state_grad)),
             }
-        return cls(prior.denoise, prior.schedule(), prior.horizon, prior.obs_dim, prior.act_dim, terms, g, prior.device)
+            dynamics = getattr(energies, "dynamics", None)
+            if dynamics is not None:
+                terms["dynamics"] = (0.0, dynamics)  # reported (E4); guidance by it is the pull
+        return cls(prior.denoise, prior.schedule(), prior.horizon, prior.obs_dim, prior.act_dim, terms, g, prior.device,
+                   dynamics)
 
     def _autocast(self) -> torch.autocast:
         return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.guidance.dtype == "bfloat16")
@@ -162,6 +178,15 @@ class GuidedSampler:
         if guide and g.form == "x0":
             d = g.guidance_scale * self.guidance_grad(x0, self._levels[0]) * free
             x0 = x0 + _clip_rms(d, g.guidance_clip, free)
+        if self.dynamics is not None:
+            x_in = x0
+            if first_obs is not None:  # the model steps from the known first state, not the denoiser's guess of it
+                x_in = x0.clone()
+                x_in[:, 0, : self.obs_dim] = first_obs
+            with self._autocast():
+                res = self.dynamics.residual(x_in).float()
+            pull = torch.cat([torch.zeros_like(x0[:, :1, : self.obs_dim]), -res], 1)
+            x0 = x0 + g.dynamics_pull * torch.cat([pull, torch.zeros_like(x0[..., self.obs_dim:])], -1) * free
         score = (sab * x0 - x) / one_m_ab
         if guide and g.form == "score":
             gd = g.guidance_scale * self.guidance_grad(x, level) * free

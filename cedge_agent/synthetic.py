@@ -223,6 +223,9 @@ class SyntheticConfig:
     batch_segments: int = 2048  # segments per sampler call
     keep_domain: float = 0.1  # stage 1: fraction with the lowest domain energy
     keep_return: float = 0.5  # stage 2: of those, fraction with the lowest return energy
+    # stage 1's energy: "domain" (E1, the paper's) or "dynamics" (E4, the target dynamics model's
+    # residual; needs energies trained with energy.dynamics)
+    first_stage: str = "domain"
     quality_transitions: int = 2000  # transitions per group checked against the true simulator
     unguided_segments: int = 2048  # segments sampled without guidance, for the quality report only
     seed: int = 0
@@ -233,6 +236,7 @@ class SyntheticConfig:
             "budget_transitions": self.budget_transitions > 0, "batch_segments": self.batch_segments > 0,
             "keep_domain": 0 < self.keep_domain <= 1, "keep_return": 0 < self.keep_return <= 1,
             "quality_transitions": self.quality_transitions >= 0, "unguided_segments": self.unguided_segments >= 0,
+            "first_stage": self.first_stage in ("domain", "dynamics"),
         }.items() if not ok]
         if bad:
             raise ValueError(f"SyntheticConfig: invalid {', '.join(f'{k}={getattr(self, k)!r}' for k in bad)}")
@@ -426,7 +430,7 @@ class SamplerFns:
 
 def sampler_fns(
     prior: Any, energies: Any, guidance: Any = None, energy_batch: int = 8192,
-    action_low: float | np.ndarray = -1.0, action_high: float | np.ndarray = 1.0,
+    action_low: float | np.ndarray = -1.0, action_high: float | np.ndarray = 1.0, first_stage: str = "domain",
 ) -> SamplerFns:
     """Wrap a trained `TrajectoryPrior` and `EnergySet` (issue 4) for generation.
 
@@ -435,7 +439,8 @@ def sampler_fns(
     (a GuidanceConfig; default: all three). Segments come back in env scale: observations
     unnormalized with the prior's normalizer, actions as sampled (the prior's action scale, i.e.
     the env's), clipped to [action_low, action_high] ([-1, 1] for every robot here). `energy` evaluates E1 (domain)
-    and E2 (return, = -J) at noise level 0 on the normalized clean segments, in chunks.
+    and E2 (return, = -J) at noise level 0 on the normalized clean segments, in chunks; with
+    ``first_stage="dynamics"`` it gives E4 (the target dynamics model's energy) in E1's place.
     """
     import torch
 
@@ -443,9 +448,12 @@ def sampler_fns(
     from cedge_agent.sampler import GuidedSampler
 
     g = guidance or GuidanceConfig()
+    if first_stage == "dynamics" and getattr(energies, "dynamics", None) is None:
+        raise ValueError("synthetic.first_stage='dynamics' needs energies trained with a dynamics model; "
+                         "retrain them with --set cedge.energy.dynamics=true or use synthetic.first_stage=domain")
     guided = GuidedSampler.from_models(prior, energies, g)
     # the unguided sampler only feeds the one-off quality report: never worth a compilation
-    unguided = GuidedSampler.from_models(prior, None, dataclasses.replace(g, compile=False))
+    unguided = GuidedSampler.from_models(prior, None, dataclasses.replace(g, compile=False, dynamics_pull=0.0))
     norm = prior.normalizer.to(prior.device)
     od = prior.obs_dim
     low = torch.as_tensor(np.broadcast_to(np.asarray(action_low, np.float32), (prior.act_dim,)).copy(), device=prior.device)
@@ -469,7 +477,7 @@ def sampler_fns(
             o = torch.as_tensor(obs[i : i + energy_batch], device=prior.device)
             a = torch.as_tensor(act[i : i + energy_batch], device=prior.device)
             e = guided.evaluate_energies(torch.cat([norm.normalize(o), a], -1), 0)
-            e1.append(e["domain"].cpu().numpy()), e2.append(e["return"].cpu().numpy())
+            e1.append(e[first_stage].cpu().numpy()), e2.append(e["return"].cpu().numpy())
         return np.concatenate(e1), np.concatenate(e2)
 
     return SamplerFns(sample=make_sample(guided), unguided_sample=make_sample(unguided), energy=energy)

@@ -302,3 +302,32 @@ def test_domain_noise_trains_saves_and_loads_and_leaves_default_hashes_alone(tmp
     assert back.domain.n_timesteps == cfg.prior.n_timesteps and back.content_hash() == es.content_hash()
     x = torch.randn(3, prior.horizon, prior.transition_dim)
     torch.testing.assert_close(back.domain(x, torch.full((1,), 5.0)), es.domain(x, torch.full((1,), 5.0)))
+
+
+def test_target_dynamics_learns_each_world_scores_segments_and_round_trips(tmp_path):
+    import dataclasses as dc
+
+    from cedge_agent.config import energy_dict
+
+    # toy worlds: s' = s + 0.1 a (source) and s' = s + 0.1 a + 0.3 (target)
+    src, trg = toy_dynamics_dataset(0.0, seed=0), toy_dynamics_dataset(0.3, seed=1)
+    cfg = make_config("smoke", "HalfCheetah")
+    assert not {"dynamics", "dynamics_hidden", "dynamics_batch_size"} & set(energy_dict(cfg.energy))
+    cfg = dc.replace(cfg, energy=dc.replace(cfg.energy, dynamics=True, dynamics_hidden=64, steps=400, lr=1e-3))
+    prior = train_prior(src, cfg, str(tmp_path / "p"), steps=5, progress=False)
+    es = train_energies(src, trg, prior, cfg, str(tmp_path / "e"), progress=False)
+    norm = prior.normalizer
+    s = torch.linspace(-1.5, 1.5, 31)[:, None]
+    a = torch.linspace(-1, 1, 31)[:, None]
+    with torch.no_grad():
+        for domain, shift in ((1.0, 0.3), (0.0, 0.0)):
+            pred = norm.unnormalize(es.dynamics.predict(norm.normalize(s), a, domain))
+            assert (pred - (s + 0.1 * a + shift)).abs().mean().item() < 0.05, domain
+    ds_s, ds_t = SegmentDataset(src, prior.horizon, norm), SegmentDataset(trg, prior.horizon, norm)
+    xs, xt = ds_s.segments(torch.arange(200)), ds_t.segments(torch.arange(200))
+    e4 = GuidedSampler.from_models(prior, es, GuidanceConfig()).evaluate_energies
+    assert e4(xt)["dynamics"].mean() < 0.2 * e4(xs)["dynamics"].mean()  # the target world's segments fit f
+    back = EnergySet.load(str(tmp_path / "e" / "energies"), prior)
+    assert back.content_hash() == es.content_hash()
+    torch.testing.assert_close(back.dynamics(xt[:5]), es.dynamics(xt[:5]))
+    assert torch.all(back.dynamics.sigma < 0.5)  # the residual RMS was measured, not left at 1

@@ -241,3 +241,31 @@ def test_bad_first_obs_shape_is_a_clear_error():
         _sampler().sample(first_obs=torch.zeros(4, 3))
     with pytest.raises(ValueError, match="pass n"):
         _sampler().sample()
+
+
+class _AffineDynamics(torch.nn.Module):
+    """s' = 2 s + a + 1: a dynamics model with a closed form, in TargetDynamics' residual interface."""
+
+    def residual(self, x):
+        return x[:, 1:, :1] - (2 * x[:, :-1, :1] + x[:, :-1, 1:] + 1)
+
+
+@pytest.mark.parametrize("alpha", [1.0, 0.5])
+def test_dynamics_pull_moves_next_states_toward_the_model_from_the_known_first_state(alpha):
+    # zero denoiser: x0_hat = 0, so at k = 1 (where x_0 = x0_hat exactly) the pulled estimate is the
+    # sample: a_0 = 0 and s_1 = alpha f(s_0, 0) with s_0 the inpainted first state
+    sched = CosineSchedule(4)
+    g = GuidanceConfig(temperature=0.0, guidance_clip=None, dynamics_pull=alpha)
+    sampler = GuidedSampler(_zero_denoiser, sched, 2, 1, 1, None, g, dynamics=_AffineDynamics())
+    s0 = torch.tensor([[0.5], [-1.0], [3.0]])
+    out = sampler.sample(first_obs=s0).trajectories
+    torch.testing.assert_close(out[:, 0, 0], s0[:, 0])
+    torch.testing.assert_close(out[:, 0, 1], torch.zeros(3))  # actions are not pulled
+    torch.testing.assert_close(out[:, 1, 0], alpha * (2 * s0[:, 0] + 1))
+    unpulled = GuidedSampler(_zero_denoiser, sched, 2, 1, 1, None, GuidanceConfig(temperature=0.0, guidance_clip=None))
+    torch.testing.assert_close(unpulled.sample(first_obs=s0).trajectories[:, 1, 0], torch.zeros(3))
+
+
+def test_dynamics_pull_without_a_model_is_refused_naming_the_fix():
+    with pytest.raises(ValueError, match="cedge.energy.dynamics=true"):
+        GuidedSampler(_zero_denoiser, CosineSchedule(4), 2, 1, 1, None, GuidanceConfig(dynamics_pull=0.3))

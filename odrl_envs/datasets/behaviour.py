@@ -210,6 +210,7 @@ def train_behaviour(config: BehaviourConfig, run_dir: str, export_dir: str | Non
     Returns the export record. The exported policy goes to `export_dir`
     (default: the package's `policies/{robot}`).
     """
+    torch.set_flush_denormal(True)  # weight decay leaves many weights denormal; on CPU they cost ~10x per matmul
     os.makedirs(run_dir, exist_ok=True)
     config_path = os.path.join(run_dir, "config.json")
     config_json = dataclasses.asdict(config)
