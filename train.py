@@ -64,7 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def resolve_run(args, task: str, method: str, seed: int):
     """(spec, validated config, run directory) of one run of these arguments."""
-    from cedge_agent.pipeline import RunSpec, resolve_config
+    from cedge_agent.pipeline import RunSpec, resolve_config, run_label
     from odrl_envs.tasks import resolve_task_id
 
     spec = RunSpec(task=resolve_task_id(task), method=method, data=args.data, guidance=args.guidance,
@@ -75,7 +75,7 @@ def resolve_run(args, task: str, method: str, seed: int):
         data_sets.append(f"data.target_quality={args.target_quality}")
     config = resolve_config(spec, [*data_sets, *args.set], args.config)
     run_dir = args.run_dir if (args.run_dir and not args.quickstart) else spec.default_run_dir(
-        args.run_dir or args.runs_root)
+        args.run_dir or args.runs_root, run_label(spec, config))
     return spec, config, run_dir
 
 
@@ -87,7 +87,7 @@ def run_one(args, method: str) -> dict:
         print(json.dumps(config.to_dict(), indent=1))
         return {}
     pipeline = Pipeline(spec, config, run_dir, args.prior_cache, device=args.device)
-    print(f"== {spec.label} on {spec.task} (preset {spec.preset}, seed {spec.seed}) -> {pipeline.run.dir}")
+    print(f"== {pipeline.label} on {spec.task} (preset {spec.preset}, seed {spec.seed}) -> {pipeline.run.dir}")
     record = pipeline.execute(evaluate=not args.no_eval, until=args.until)
     return {**record, "run_dir": pipeline.run.dir}
 

@@ -367,9 +367,16 @@ class RunSpec:
             return "diffuser"
         return self.method if self.guidance == "all" else f"{self.method}[{self.guidance}]"
 
-    def default_run_dir(self, root: str = "runs") -> str:
-        name = self.label.replace("[", "-").replace("]", "").replace("+", "_")
+    def default_run_dir(self, root: str = "runs", label: str | None = None) -> str:
+        name = (label or self.label).replace("[", "-").replace("]", "").replace("+", "_")
         return os.path.join(root, self.task, f"{name}-{self.preset}-seed{self.seed}")
+
+
+def run_label(spec: RunSpec, config: PipelineConfig) -> str:
+    """The spec's label, marked "+dyn" for a CEDGE method whose guidance uses the dynamics pull, so
+    reports never pool runs with and without it."""
+    pull = spec.method in ("cedge-planner", "cedge-policy") and config.cedge.guidance.dynamics_pull > 0
+    return spec.label + ("+dyn" if pull else "")
 
 
 def resolve_config(spec: RunSpec, overrides: list[str] | None = None, config_file: str | None = None) -> PipelineConfig:
@@ -470,7 +477,8 @@ class Pipeline:
         self.progress = progress
         self.robot = self.spec.task.split("-")[0]
         spec_record = {**dataclasses.asdict(self.spec)}
-        self.run = Run(run_dir, spec_record, self.spec.label, config.to_dict(),
+        self.label = run_label(self.spec, config)
+        self.run = Run(run_dir, spec_record, self.label, config.to_dict(),
                        identity=lambda cfg: run_identity(self.spec.method, cfg, full_defaults()))
         self._source = self._target = None
         self._prior = self._energies = None
@@ -720,7 +728,7 @@ class Pipeline:
         env_kwargs = {"max_episode_steps": ec.max_episode_steps} if ec.max_episode_steps else None
         result = evaluate(agent, self.spec.task, episodes=episodes, seeds=[self.spec.seed], n_envs=ec.n_envs,
                           env_kwargs=env_kwargs)
-        result.extra = {"label": self.spec.label, "agent": out["agent"], "max_episode_steps": ec.max_episode_steps or 1000}
+        result.extra = {"label": self.label, "agent": out["agent"], "max_episode_steps": ec.max_episode_steps or 1000}
         json_path, csv_path = result.save(self.path("eval"))
         return {"results": json_path, "csv": csv_path, "mean_score": result.mean_score,
                 "mean_return": float(np.mean(result.returns))}, False
@@ -734,7 +742,7 @@ class Pipeline:
         from cedge_agent.runs import exclusive_run
 
         seed_everything(self.spec.seed)
-        with exclusive_run(self.run.dir, f"train.py {self.spec.label} on {self.spec.task}"):
+        with exclusive_run(self.run.dir, f"train.py {self.label} on {self.spec.task}"):
             for name in stages_until(self.spec.method, until):
                 if name == "evaluate" and not evaluate:
                     continue

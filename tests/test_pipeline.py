@@ -267,3 +267,21 @@ def test_a_run_is_identified_by_the_config_sections_its_stages_read(tmp_path):
     assert set(run_identity("iql", defaults)) == {"data", "eval", "iql", "iql_reward_normalization"}
     assert set(run_identity("mobody", defaults)) == {"data", "dara", "eval", "mobody"}
     assert run_identity("iql", record["config"], defaults)["data"]["target_quality"] == "medium"
+
+
+def test_dynamics_pull_marks_the_label_and_run_dir_and_the_none_ablation_turns_it_off():
+    from cedge_agent.pipeline import RunSpec, resolve_config, run_label
+
+    pull = ["cedge.energy.dynamics=true", "cedge.guidance.dynamics_pull=0.5"]
+    spec = RunSpec(task="HalfCheetah-gravity-0.5", method="cedge-planner", preset="cpu")
+    cfg = resolve_config(spec, pull)
+    assert cfg.cedge.guidance.dynamics_pull == 0.5 and cfg.cedge.energy.dynamics
+    assert run_label(spec, cfg) == "cedge-planner+dyn"
+    assert spec.default_run_dir("runs", run_label(spec, cfg)).endswith("cedge-planner_dyn-cpu-seed0")
+    assert run_label(spec, resolve_config(spec)) == "cedge-planner"
+    iql = RunSpec(task="HalfCheetah-gravity-0.5", method="iql", preset="cpu")
+    assert run_label(iql, resolve_config(iql, pull)) == "iql[source+target]"
+    none = RunSpec(task="HalfCheetah-gravity-0.5", method="cedge-planner", guidance="none", preset="cpu")
+    preset_with_pull = ["cedge.energy.dynamics=true"]
+    cfg_none = resolve_config(none, preset_with_pull)
+    assert cfg_none.cedge.guidance.dynamics_pull == 0.0 and run_label(none, cfg_none) == "cedge-planner[none]"
