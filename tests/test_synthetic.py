@@ -166,9 +166,24 @@ def test_smoke_generation_with_the_cedge_sampler(tmp_path):
             unguided_sample_fn=fns.unguided_sample, source_data=src, progress=False, verbose=False,
         )
         # determinism: the same seed gives the same segments
-        o1, _ = fns.sample(3, 5)
+        o1, a1 = fns.sample(3, 5)
         o2, _ = fns.sample(3, 5)
         np.testing.assert_array_equal(o1, o2)
+        with pytest.raises(ValueError, match="cedge.energy.dynamics=true"):
+            sampler_fns(prior, es, cfg.guidance, first_stage="dynamics")
+        # with a dynamics model, stage 1 ranks by E4 and the pull guides the samples
+        import dataclasses
+
+        dyn_cfg = dataclasses.replace(cfg, energy=dataclasses.replace(cfg.energy, dynamics=True, dynamics_hidden=32))
+        es4 = train_energies(src, trg, prior, dyn_cfg, str(tmp_path / "dyn"), progress=False, task=target)
+        pulled = dataclasses.replace(cfg.guidance, dynamics_pull=0.5)
+        fns4 = sampler_fns(prior, es4, pulled, first_stage="dynamics")
+        e_stage1, e_ret = fns4.energy(o1, a1)
+        x = torch.cat([prior.normalizer.normalize(torch.as_tensor(o1)), torch.as_tensor(a1)], -1)
+        with torch.no_grad():
+            np.testing.assert_allclose(e_stage1, es4.dynamics(x).numpy(), rtol=1e-5)
+            np.testing.assert_allclose(e_ret, es4.ret(x, torch.zeros(1)).numpy(), rtol=1e-5)
+        assert not np.array_equal(fns4.sample(3, 5)[0], sampler_fns(prior, es4, cfg.guidance).sample(3, 5)[0])
     finally:
         torch.set_num_threads(prev)
     h = prior.horizon
