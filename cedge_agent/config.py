@@ -303,12 +303,13 @@ DIFFUSER_VALUE_GUIDANCE_DEFAULT = (0.1, 2)
 def diffuser_guidance(robot: str, base: GuidanceConfig) -> GuidanceConfig:
     """The Diffuser baseline's sampling: guided by the return-to-go value alone (E2 of an energy set
     with ``return_target="rtg"``) in Diffuser's form and strengths, ranked by it, temperature 1.
-    Diffuser takes two gradient steps per denoising step; here one, as for every other method."""
+    Diffuser takes two gradient steps per denoising step; here one, as for every other method.
+    No dynamics pull: the baseline as published."""
     scale, stop = DIFFUSER_VALUE_GUIDANCE.get(robot, DIFFUSER_VALUE_GUIDANCE_DEFAULT)
     return dataclasses.replace(
         base, use_domain=False, use_return=True, use_policy=False, lambda_return=1.0, form="mean",
         guidance_scale=scale, guidance_clip=None, normalize_terms=False, stop_grad_steps=stop, skip_noisiest=0,
-        temperature=1.0,
+        temperature=1.0, dynamics_pull=0.0,  # the baseline as published: no target dynamics model
     )
 
 
@@ -360,6 +361,13 @@ def make_config(preset: str = "paper", robot: str = "HalfCheetah", seed: int = 0
         # prior's own; every stronger setting, in every form, fools the domain classifiers and
         # raises the target-dynamics error.
         guidance = dataclasses.replace(guidance, dtype="bfloat16", guidance_scale=0.1, guidance_clip=0.1)
+        # The target dynamics model and its pull (an addition to the paper's three energies): chosen on
+        # the dev tasks HalfCheetah-gravity-0.5, HalfCheetah-friction-0.1 and Hopper-gravity-0.5, where
+        # alone among the settings measured it makes guided (and filtered) samples more physical than
+        # the prior's own: target-dynamics RMSE 0.471 -> 0.335, 0.489 -> 0.323, 0.158 -> 0.131 with
+        # the setting above (docs/RESULTS.md, docs/results/guidance_sweep_*_dynamics.txt).
+        energy = dataclasses.replace(energy, dynamics=True)
+        guidance = dataclasses.replace(guidance, dynamics_pull=0.6)
     elif preset == "smoke":
         prior = dataclasses.replace(
             prior, base_channels=8, time_emb_dim=8, n_groups=4, steps=60, batch_size=32,

@@ -155,7 +155,7 @@ def preset_config(preset: str, task: str, seed: int = 0) -> PipelineConfig:
             data=DataConfig(source_transitions=200_000),
             cedge=cedge,
             reward=RewardConfig(steps=5_000, log_every=500, checkpoint_every=2_500, seed=seed),
-            synthetic=SyntheticConfig(budget_transitions=200_000, seed=seed),
+            synthetic=SyntheticConfig(budget_transitions=200_000, first_stage="dynamics", seed=seed),
             iql=dataclasses.replace(IQLConfig(), max_steps=30_000, seed=seed, **_iql_intervals(30_000, 6)),
             td3bc=TD3BCConfig(max_steps=30_000, seed=seed, **_iql_intervals(30_000, 6)),
             dara=DARAConfig(steps=5_000, ckpt_every=1_000, seed=seed),
@@ -180,7 +180,7 @@ def preset_config(preset: str, task: str, seed: int = 0) -> PipelineConfig:
             cedge=cedge,
             reward=RewardConfig(steps=2_000, log_every=500, checkpoint_every=1_000, seed=seed),
             synthetic=SyntheticConfig(budget_transitions=30_000, batch_segments=1024, unguided_segments=512,
-                                      quality_transitions=500, seed=seed),
+                                      quality_transitions=500, first_stage="dynamics", seed=seed),
             iql=dataclasses.replace(IQLConfig(), max_steps=5_000, seed=seed, **_iql_intervals(5_000)),
             td3bc=TD3BCConfig(max_steps=5_000, seed=seed, **_iql_intervals(5_000)),
             dara=DARAConfig(steps=1_000, ckpt_every=500, seed=seed),
@@ -385,6 +385,9 @@ def resolve_config(spec: RunSpec, overrides: list[str] | None = None, config_fil
     g = config.cedge.guidance
     if spec.method == "diffuser":
         g = diffuser_guidance(config.cedge.robot, g)
+        # it guides by its value alone: no dynamics model to train
+        config = dataclasses.replace(config, cedge=dataclasses.replace(
+            config.cedge, energy=dataclasses.replace(config.cedge.energy, dynamics=False)))
     else:
         ablation = GuidanceConfig.ablation(spec.guidance)
         g = dataclasses.replace(g, use_domain=ablation.use_domain, use_return=ablation.use_return,
