@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Evaluate a trained agent in a target world, or report on many runs.
 
-    python evaluate.py --run runs/HalfCheetah-gravity-0.5/cedge-policy-cpu-seed0
+    python evaluate.py --run runs/HalfCheetah-gravity-0.5/cedge-policy_dyn-cpu-seed0
     python evaluate.py --model policy.zip --task HalfCheetah-gravity-0.5 --episodes 10 --seeds 0 1 2
     python evaluate.py report runs/            # markdown table + plot of every evaluated run
 
@@ -25,6 +25,7 @@ def _evaluate(args) -> int:
     from odrl_envs.tasks import resolve_task_id
 
     torch.set_num_threads(args.threads)
+    torch.set_flush_denormal(True)  # trained weights hold denormal floats (weight decay); on CPU they cost ~2-10x per matmul
     from odrl_envs.evaluation import evaluate
 
     device = check_device(args.device)

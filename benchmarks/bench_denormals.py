@@ -86,7 +86,6 @@ def main() -> None:
     for flush in (False, True):
         torch.set_flush_denormal(flush)
         sampler = GuidedSampler.from_models(prior, es, g)
-        torch.set_flush_denormal(flush)  # the sampler turns it on; measure both ways
         step_ms = time_ms(train_step, args.reps)
         with torch.no_grad():
             call_ms = time_ms(sample_call, max(2, args.reps // 3))

@@ -59,6 +59,7 @@ def main() -> None:
                     help="compiled: GuidanceConfig(compile=True); compilation is timed separately (first decision)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    torch.set_flush_denormal(True)  # saved weights hold denormal floats: measured as train.py and evaluate.py run
     peak = {"float32": matmul_gflops(torch.float32), "bfloat16": matmul_gflops(torch.bfloat16)}
     print(f"preset={args.preset} threads={args.threads}; measured 1024^3 matmul: float32 {peak['float32']:.1f} GFLOP/s, "
           f"bfloat16 {peak['bfloat16']:.1f} GFLOP/s")

@@ -86,6 +86,7 @@ def main() -> None:
                     help="also score N transitions of the task's source data replayed in the target world")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    torch.set_flush_denormal(True)  # saved weights hold denormal floats: measured as train.py and evaluate.py run
 
     prior = TrajectoryPrior.load(args.prior)
     energies = EnergySet.load(args.energies, prior)

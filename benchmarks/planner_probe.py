@@ -1,7 +1,7 @@
 """Which part of a planner carries its score: the prior's samples, the ranking, or the guidance?
 
     python benchmarks/planner_probe.py --task HalfCheetah-gravity-0.5 \
-        --planner runs/HalfCheetah-gravity-0.5/cedge-planner-cpu-seed0/planner \
+        --planner runs/HalfCheetah-gravity-0.5/cedge-planner_dyn-cpu-seed0/planner \
         --settings prior none@0/1 "all@0.03/0.05:form=x0,norm=1"
 
 Each saved planner is evaluated under each setting: "prior" is the prior alone (one candidate,
@@ -48,12 +48,14 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    torch.set_flush_denormal(True)  # saved weights hold denormal floats: measured as train.py and evaluate.py run
     env = gymnasium.make(args.task)
     for path in args.planner:
         base = CEDGEPlanner.load(path, observation_space=env.observation_space)
         for text in args.settings:
             ranked = text != "prior"
-            fields = dict(dtype=args.dtype, n_candidates=args.candidates, compile=False)
+            # the saved pull applies only where a setting asks for it (pull=...): "prior" and "none@..." are unguided
+            fields = dict(dtype=args.dtype, n_candidates=args.candidates, compile=False, dynamics_pull=0.0)
             guidance = (parse_setting(text, dataclasses.replace(base.guidance, **fields)) if ranked
                         else dataclasses.replace(base.guidance, **fields))
             planner = CEDGEPlanner(base.prior, base.energies if ranked else None, guidance, base.action_space,

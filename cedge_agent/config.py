@@ -194,7 +194,8 @@ class GuidanceConfig:
     the x0-form gradient step of sum_t ||s'_t - f(s_t, a_t)||^2 / 2 with the target dynamics model
     f held fixed (no gradient through its inputs: through them the step is ill-conditioned and,
     measured, raises the energy it descends). It corrects the prior's own physics error as well as
-    the source-target shift, which E1 (a density ratio) cannot; 0 = off (the paper's guidance).
+    the source-target shift, which E1 (a density ratio) cannot; 0 = off (the paper's guidance). The
+    score form's clip is relative to the score computed from the pulled estimate (as tuned).
     """
 
     use_domain: bool = True

@@ -372,11 +372,23 @@ class RunSpec:
         return os.path.join(root, self.task, f"{name}-{self.preset}-seed{self.seed}")
 
 
+def uses_dynamics_model(spec: RunSpec, config: PipelineConfig) -> bool:
+    """Whether the run's planner or synthetic data use the target dynamics model (pull or E4 filter)."""
+    pull = spec.method in ("cedge-planner", "cedge-policy", "diffuser") and config.cedge.guidance.dynamics_pull > 0
+    return pull or (spec.method == "cedge-policy" and config.synthetic.first_stage == "dynamics")
+
+
 def run_label(spec: RunSpec, config: PipelineConfig) -> str:
-    """The spec's label, marked "+dyn" for a CEDGE method whose guidance uses the dynamics pull, so
-    reports never pool runs with and without it."""
-    pull = spec.method in ("cedge-planner", "cedge-policy") and config.cedge.guidance.dynamics_pull > 0
-    return spec.label + ("+dyn" if pull else "")
+    """The spec's label, marked "+dyn" where the run uses the target dynamics model, so reports never
+    pool runs with and without it."""
+    return spec.label + ("+dyn" if uses_dynamics_model(spec, config) else "")
+
+
+def _without_dynamics(config: PipelineConfig) -> PipelineConfig:
+    cedge = config.cedge
+    cedge = dataclasses.replace(cedge, energy=dataclasses.replace(cedge.energy, dynamics=False),
+                                guidance=dataclasses.replace(cedge.guidance, dynamics_pull=0.0))
+    return dataclasses.replace(config, cedge=cedge, synthetic=dataclasses.replace(config.synthetic, first_stage="domain"))
 
 
 def resolve_config(spec: RunSpec, overrides: list[str] | None = None, config_file: str | None = None) -> PipelineConfig:
@@ -385,15 +397,14 @@ def resolve_config(spec: RunSpec, overrides: list[str] | None = None, config_fil
     g = config.cedge.guidance
     if spec.method == "diffuser":
         g = diffuser_guidance(config.cedge.robot, g)
-        # it guides by its value alone: no dynamics model to train
-        config = dataclasses.replace(config, cedge=dataclasses.replace(
-            config.cedge, energy=dataclasses.replace(config.cedge.energy, dynamics=False)))
+        config = _without_dynamics(config)  # it guides by its value alone
     else:
         ablation = GuidanceConfig.ablation(spec.guidance)
         g = dataclasses.replace(g, use_domain=ablation.use_domain, use_return=ablation.use_return,
-                                use_policy=ablation.use_policy,
-                                dynamics_pull=0.0 if spec.guidance == "none" else g.dynamics_pull)
+                                use_policy=ablation.use_policy)
     config = dataclasses.replace(config, cedge=dataclasses.replace(config.cedge, guidance=g))
+    if spec.guidance == "none" and spec.method != "diffuser":  # unguided: no dynamics model, pull or E4 filter
+        config = _without_dynamics(config)
     if config_file:
         config = apply_config_dict(config, load_config_file(config_file), f"--config {config_file}")
     config = apply_overrides(config, overrides or [])
@@ -402,9 +413,16 @@ def resolve_config(spec: RunSpec, overrides: list[str] | None = None, config_fil
 
 
 def check_task_config(config: PipelineConfig, task: str) -> None:
-    """Fields that must agree with the task: today the robot the CEDGE config was built for."""
+    """Fields that must agree with the task (the robot the CEDGE config was built for) and with each
+    other (the dynamics pull and the E4 filter need the dynamics model), checked before any training."""
     from cedge_agent.config import robot_of
 
+    needs = [f for f, on in (("cedge.guidance.dynamics_pull", config.cedge.guidance.dynamics_pull > 0),
+                             ("synthetic.first_stage=dynamics", config.synthetic.first_stage == "dynamics")) if on]
+    if needs and not config.cedge.energy.dynamics:
+        raise ValueError(f"{' and '.join(needs)} need the target dynamics model, but cedge.energy.dynamics is false; "
+                         "set cedge.energy.dynamics=true, or turn both off: cedge.guidance.dynamics_pull=0 "
+                         "synthetic.first_stage=domain")
     robot = robot_of(task)
     if config.cedge.robot != robot:
         raise ValueError(f"cedge.robot={config.cedge.robot!r} contradicts the task {task} (a {robot}); "

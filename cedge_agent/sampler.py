@@ -64,8 +64,6 @@ class GuidedSampler:
                  guidance: GuidanceConfig | None = None, device: str | torch.device = "cpu",
                  dynamics: "torch.nn.Module | None" = None) -> None:
         self.denoise = denoise
-        # trained weights hold many denormal floats (weight decay): flushed to zero, CPU matmuls run ~10x faster
-        torch.set_flush_denormal(True)
         self.guidance = guidance or GuidanceConfig()
         if self.guidance.dtype not in ("float32", "bfloat16"):
             raise ValueError(f"guidance.dtype must be 'float32' or 'bfloat16', got {self.guidance.dtype!r}")

@@ -350,6 +350,7 @@ def generate_synthetic(
         "n_segments_unhealthy_start": int(n_unhealthy_start),
         "n_segments_valid": int(len(obs)),
         "n_segments_after_domain_filter": int(n_kept(len(obs), config.keep_domain)),
+        "first_stage_energy": config.first_stage,  # with "dynamics" the domain_energy_* rows hold E4
         "n_segments_kept": int(len(kept)),
         "n_transitions_generated": int(len(obs) * (horizon - 1)),
         "n_transitions": int(len(trans["observations"])),

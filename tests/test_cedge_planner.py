@@ -186,3 +186,29 @@ def test_a_planner_without_a_ranking_energy_draws_one_candidate_per_env(planner)
     bare.sampler.sample = spy
     bare.predict(src["observations"][:3])
     assert p.guidance.n_candidates > 1 and sizes == [3]
+
+
+def test_a_planner_with_the_dynamics_pull_round_trips_and_differs_from_one_without(planner, tmp_path):
+    import dataclasses
+
+    from cedge_agent.energies import train_energies
+    from test_cedge_helpers import rollout_dataset
+
+    p, _, src = planner
+    from cedge_agent.config import make_config
+
+    trg = rollout_dataset(n_episodes=2, ep_len=40, seed=10)
+    cfg = make_config("smoke", "HalfCheetah")
+    dyn = dataclasses.replace(cfg, energy=dataclasses.replace(cfg.energy, dynamics=True, dynamics_hidden=32))
+    es = train_energies(src, trg, p.prior, dyn, str(tmp_path / "e"), progress=False)
+    pulled = CEDGEPlanner(p.prior, es, dataclasses.replace(p.guidance, dynamics_pull=0.5), p.action_space, seed=3)
+    plain = CEDGEPlanner(p.prior, es, p.guidance, p.action_space, seed=3)
+    pulled.save(str(tmp_path / "agent"))
+    back = CEDGEPlanner.load(str(tmp_path / "agent"))
+    assert back.guidance.dynamics_pull == 0.5 and back.energies.dynamics is not None
+    obs = src["observations"][:3]
+    for q in (pulled, back, plain):
+        q.set_seed(2)
+    a_pulled, a_back, a_plain = pulled.predict(obs)[0], back.predict(obs)[0], plain.predict(obs)[0]
+    np.testing.assert_array_equal(a_pulled, a_back)
+    assert not np.array_equal(a_pulled, a_plain)
