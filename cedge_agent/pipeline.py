@@ -173,14 +173,18 @@ def preset_config(preset: str, task: str, seed: int = 0) -> PipelineConfig:
             energy=dataclasses.replace(cedge.energy, steps=1_500, log_every=50, ckpt_every=500),
             # float32: at 16 candidates the sampler is bound by per-op overhead, where bf16 casts cost more
             # eager: at this budget a compilation (~1 min) costs more than it saves
-            guidance=dataclasses.replace(cedge.guidance, n_candidates=16, dtype="float32", compile=False),
+            # the paper's guidance: with 1,500 steps the dynamics model is too weak to pull (measured on a
+            # fresh clone: planner 13.7 and policy 26.9 with it, 34.3 and 42.3 without, in 14.7 min vs 11.5)
+            guidance=dataclasses.replace(cedge.guidance, n_candidates=16, dtype="float32", compile=False,
+                                         dynamics_pull=0.0),
         )
+        cedge = dataclasses.replace(cedge, energy=dataclasses.replace(cedge.energy, dynamics=False))
         return PipelineConfig(
             data=DataConfig(source_transitions=100_000, target_transitions=5_000, target_finetune_steps=0),
             cedge=cedge,
             reward=RewardConfig(steps=2_000, log_every=500, checkpoint_every=1_000, seed=seed),
             synthetic=SyntheticConfig(budget_transitions=30_000, batch_segments=1024, unguided_segments=512,
-                                      quality_transitions=500, first_stage="dynamics", seed=seed),
+                                      quality_transitions=500, seed=seed),
             iql=dataclasses.replace(IQLConfig(), max_steps=5_000, seed=seed, **_iql_intervals(5_000)),
             td3bc=TD3BCConfig(max_steps=5_000, seed=seed, **_iql_intervals(5_000)),
             dara=DARAConfig(steps=1_000, ckpt_every=500, seed=seed),
