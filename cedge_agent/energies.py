@@ -147,8 +147,8 @@ class TargetDynamics(nn.Module):
         through its inputs)."""
         od = self.obs_dim
         with torch.no_grad():
-            pred = self.predict(x[:, :-1, :od].detach(), x[:, :-1, od:].detach())
-        return x[:, 1:, :od] - pred.detach()
+            pred = self.predict(x[:, :-1, :od], x[:, :-1, od:])
+        return x[:, 1:, :od] - pred
 
     def forward(self, x: torch.Tensor, k: torch.Tensor | None = None) -> torch.Tensor:
         return 0.5 * (self.residual(x).float() / self.sigma).pow(2).sum((1, 2))

@@ -173,13 +173,11 @@ def preset_config(preset: str, task: str, seed: int = 0) -> PipelineConfig:
             energy=dataclasses.replace(cedge.energy, steps=1_500, log_every=50, ckpt_every=500),
             # float32: at 16 candidates the sampler is bound by per-op overhead, where bf16 casts cost more
             # eager: at this budget a compilation (~1 min) costs more than it saves
-            # the paper's guidance: with 1,500 steps the dynamics model is too weak to pull (measured on a
-            # fresh clone: planner 13.7 and policy 26.9 with it, 34.3 and 42.3 without, in 14.7 min vs 11.5)
-            guidance=dataclasses.replace(cedge.guidance, n_candidates=16, dtype="float32", compile=False,
-                                         dynamics_pull=0.0),
+            guidance=dataclasses.replace(cedge.guidance, n_candidates=16, dtype="float32", compile=False),
         )
-        cedge = dataclasses.replace(cedge, energy=dataclasses.replace(cedge.energy, dynamics=False))
-        return PipelineConfig(
+        # the paper's guidance: with 1,500 steps the dynamics model is too weak to pull (measured on a
+        # fresh clone: planner 13.7 and policy 26.9 with it, 34.3 and 42.3 without, in 14.7 min vs 11.5)
+        return _without_dynamics(PipelineConfig(
             data=DataConfig(source_transitions=100_000, target_transitions=5_000, target_finetune_steps=0),
             cedge=cedge,
             reward=RewardConfig(steps=2_000, log_every=500, checkpoint_every=1_000, seed=seed),
@@ -193,7 +191,7 @@ def preset_config(preset: str, task: str, seed: int = 0) -> PipelineConfig:
                                 seed=seed, **_iql_intervals(6_000)),
             eval=EvalConfig(episodes=2, n_envs=2, planner_episodes=1),
             planner_replan_every=2,
-        )
+        ))
     # smoke
     return PipelineConfig(
         data=DataConfig(source_transitions=3_000, target_transitions=1_000, target_finetune_steps=0),
@@ -598,8 +596,8 @@ class Pipeline:
         # guidance settings do not change training: leave them out of what the energies record
         train_config = dataclasses.replace(self.config.cedge, guidance=GuidanceConfig())
         energy_key = dataclasses.asdict(train_config.energy)
-        for name in ("domain_noise", "dynamics", "dynamics_hidden", "dynamics_batch_size"):
-            if energy_key[name] == ENERGY_LATER_DEFAULTS[name]:  # as before the field existed: cached sets keep their keys
+        for name, default in ENERGY_LATER_DEFAULTS.items():  # at "as before": cached sets keep their keys
+            if name != "return_base_channels" and energy_key[name] == default:  # that one was in the key from the start
                 energy_key.pop(name)
         key = sha256_json({"energy": energy_key, "prior": prior.content_hash(),
                            "data": [source.metadata["content_sha256"], target.metadata["content_sha256"]],

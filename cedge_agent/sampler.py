@@ -183,8 +183,8 @@ class GuidedSampler:
                 x_in[:, 0, : self.obs_dim] = first_obs
             with self._autocast():
                 res = self.dynamics.residual(x_in).float()
-            pull = torch.cat([torch.zeros_like(x0[:, :1, : self.obs_dim]), -res], 1)
-            x0 = x0 + g.dynamics_pull * torch.cat([pull, torch.zeros_like(x0[..., self.obs_dim:])], -1) * free
+            x0 = x0.clone()  # next states only: the first state and every action stay as denoised
+            x0[:, 1:, : self.obs_dim] = x0[:, 1:, : self.obs_dim] - g.dynamics_pull * res
         score = (sab * x0 - x) / one_m_ab
         if guide and g.form == "score":
             gd = g.guidance_scale * self.guidance_grad(x, level) * free

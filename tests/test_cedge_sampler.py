@@ -253,17 +253,19 @@ class _AffineDynamics(torch.nn.Module):
 @pytest.mark.parametrize("alpha", [1.0, 0.5])
 def test_dynamics_pull_moves_next_states_toward_the_model_from_the_known_first_state(alpha):
     # zero denoiser: x0_hat = 0, so at k = 1 (where x_0 = x0_hat exactly) the pulled estimate is the
-    # sample: a_0 = 0 and s_1 = alpha f(s_0, 0) with s_0 the inpainted first state
+    # sample: actions 0, s_1 = alpha f(s_0, 0) with s_0 the inpainted first state, and s_2 = alpha
+    # f(0, 0) = alpha (each next state pulled from the denoised state before it, all at once)
     sched = CosineSchedule(4)
     g = GuidanceConfig(temperature=0.0, guidance_clip=None, dynamics_pull=alpha)
-    sampler = GuidedSampler(_zero_denoiser, sched, 2, 1, 1, None, g, dynamics=_AffineDynamics())
+    sampler = GuidedSampler(_zero_denoiser, sched, 3, 1, 1, None, g, dynamics=_AffineDynamics())
     s0 = torch.tensor([[0.5], [-1.0], [3.0]])
     out = sampler.sample(first_obs=s0).trajectories
     torch.testing.assert_close(out[:, 0, 0], s0[:, 0])
-    torch.testing.assert_close(out[:, 0, 1], torch.zeros(3))  # actions are not pulled
+    torch.testing.assert_close(out[:, :, 1], torch.zeros(3, 3))  # actions are not pulled
     torch.testing.assert_close(out[:, 1, 0], alpha * (2 * s0[:, 0] + 1))
-    unpulled = GuidedSampler(_zero_denoiser, sched, 2, 1, 1, None, GuidanceConfig(temperature=0.0, guidance_clip=None))
-    torch.testing.assert_close(unpulled.sample(first_obs=s0).trajectories[:, 1, 0], torch.zeros(3))
+    torch.testing.assert_close(out[:, 2, 0], torch.full((3,), alpha))
+    unpulled = GuidedSampler(_zero_denoiser, sched, 3, 1, 1, None, GuidanceConfig(temperature=0.0, guidance_clip=None))
+    torch.testing.assert_close(unpulled.sample(first_obs=s0).trajectories[:, 1:, 0], torch.zeros(3, 2))
 
 
 def test_dynamics_pull_without_a_model_is_refused_naming_the_fix():
