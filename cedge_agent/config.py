@@ -138,11 +138,22 @@ class EnergyConfig:
     # energy E4 = sum_t ||(s'_t - f(s_t, a_t)) / sigma||^2 / 2 (sigma: its per-dim target residual RMS).
     dynamics: bool = False
     dynamics_hidden: int = 512  # three hidden layers
-    dynamics_batch_size: int = 256  # per domain
+    dynamics_batch_size: int = 256  # source transitions per step (and target ones, unless set below)
+    # target transitions per step; 0: a source dynamics model (E4 and the pull read its source head).
+    # Measured on HalfCheetah-gravity-0.5 and friction-0.1 (benchmarks/dynamics_probe.py): on the
+    # source-like states the prior generates, every correction fitted on the 5,000 target
+    # transitions (the domain input, a constant, a linear map, a small MLP) raised the error against
+    # the true target simulator over the source model's own
+    dynamics_target_batch_size: int | None = None
+    dynamics_standardize: bool = False  # learn the one-step change standardized per dimension
+    dynamics_lr: float | None = None  # its own Adam group: this lr, no weight decay, warm-up + cosine
+    dynamics_dtype: Literal["float32", "bfloat16"] = "float32"  # autocast of its training step
 
     def __post_init__(self) -> None:
         check_fields(self, {
             "dynamics": boolean, "dynamics_hidden": integer(1, 8192), "dynamics_batch_size": integer(1, 65_536),
+            "dynamics_target_batch_size": optional(integer(0, 65_536)), "dynamics_standardize": boolean,
+            "dynamics_lr": optional(number(0, 1, lo_open=True)), "dynamics_dtype": DTYPE,
             "hidden": integer(1, 4096), "return_kernel_size": integer(1, 31),
             "return_base_channels": optional(integer(1, 512)), "gamma": number(0, 1), "return_target": one_of("segment", "rtg"),
             "lr": number(0, 1, lo_open=True), "weight_decay": number(0, 10), "batch_size": integer(2, 65_536),
@@ -157,7 +168,9 @@ class EnergyConfig:
 # EnergyConfig fields added later, at their "as before" values: left out of the config's JSON, the
 # energies' metadata and their resume identity, so artifacts made before them keep their hashes
 ENERGY_LATER_DEFAULTS: dict[str, Any] = {"return_base_channels": None, "domain_noise": False, "dynamics": False,
-                                         "dynamics_hidden": 512, "dynamics_batch_size": 256}
+                                         "dynamics_hidden": 512, "dynamics_batch_size": 256,
+                                         "dynamics_target_batch_size": None, "dynamics_standardize": False,
+                                         "dynamics_lr": None, "dynamics_dtype": "float32"}
 
 
 def energy_dict(config: EnergyConfig) -> dict[str, Any]:
@@ -367,7 +380,12 @@ def make_config(preset: str = "paper", robot: str = "HalfCheetah", seed: int = 0
         # alone among the settings measured it makes guided (and filtered) samples more physical than
         # the prior's own: target-dynamics RMSE 0.471 -> 0.335, 0.489 -> 0.323, 0.158 -> 0.131 with
         # the setting above (docs/RESULTS.md, docs/results/guidance_sweep_*_dynamics.txt).
-        energy = dataclasses.replace(energy, dynamics=True)
+        # Its recipe (benchmarks/dynamics_probe.py, HalfCheetah-gravity-0.5): a source model (no target
+        # rows, see dynamics_target_batch_size), the change standardized, 2,048 transitions per step in
+        # bfloat16, lr 3e-3 with warm-up and cosine decay: RMSE against the true target simulator on
+        # held-out source states 0.37 -> ~0.25 for about the same time per step.
+        energy = dataclasses.replace(energy, dynamics=True, dynamics_batch_size=2_048, dynamics_target_batch_size=0,
+                                     dynamics_standardize=True, dynamics_lr=3e-3, dynamics_dtype="bfloat16")
         guidance = dataclasses.replace(guidance, dynamics_pull=0.6)
     elif preset == "smoke":
         prior = dataclasses.replace(

@@ -126,21 +126,39 @@ class PolicyEnergy(nn.Module):
 
 
 class TargetDynamics(nn.Module):
-    """s'_d = s + g(s, a, d) on normalized states, d = 0 (source) or 1 (target); E4 reads d = 1.
+    """s'_d = s + delta_mean + delta_std * g(s, a, d) on normalized states, d = 0 (source) or 1 (target).
 
-    ``sigma`` (obs,) is the RMS of the target residuals, an exponential average over training
-    batches, so E4 is a Gaussian negative log-likelihood up to a constant."""
+    With ``standardize``, ``delta_mean``/``delta_std`` (obs,) standardize the one-step change s' - s
+    (fitted on the source transitions when training starts), so every dimension is learned at its
+    own scale; without, they stay 0 / 1 and g's output is in state units. ``head`` is the world E4 and the
+    pull read: 1 (target) when target transitions train the model, else 0 (a source model standing
+    in for the target's). ``sigma`` (obs,) is the RMS of that head's residuals, an exponential
+    average over training batches, so E4 is a Gaussian negative log-likelihood up to a constant."""
 
-    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 512) -> None:
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 512, head: float = 1.0,
+                 standardize: bool = False) -> None:
         super().__init__()
         self.obs_dim = obs_dim
+        self.head = float(head)
         self.net = mlp(obs_dim + act_dim + 1, hidden, obs_dim, n_hidden=3)
         self.register_buffer("sigma", torch.ones(obs_dim))
+        # saved only when standardizing, so the weights (and hashes) of models made before are unchanged
+        self.register_buffer("delta_mean", torch.zeros(obs_dim), persistent=standardize)
+        self.register_buffer("delta_std", torch.ones(obs_dim), persistent=standardize)
 
-    def predict(self, s: torch.Tensor, a: torch.Tensor, domain: float = 1.0) -> torch.Tensor:
-        """(..., obs), (..., act) -> next states (..., obs) in the world ``domain`` (1 target, 0 source)."""
-        d = torch.full((*s.shape[:-1], 1), float(domain), device=s.device, dtype=s.dtype)
-        return s + self.net(torch.cat([s, a, d], -1)).to(s.dtype)
+    def fit_delta(self, s: torch.Tensor, s_next: torch.Tensor) -> None:
+        """Standardize the one-step change by these transitions' mean and std."""
+        d = (s_next - s).float()
+        self.delta_mean.copy_(d.mean(0))
+        self.delta_std.copy_(d.std(0).clamp_min(1e-6))
+
+    def predict(self, s: torch.Tensor, a: torch.Tensor, domain: float | None = None) -> torch.Tensor:
+        """(..., obs), (..., act) -> next states (..., obs) in the world ``domain`` (1 target, 0
+        source; default: the model's head)."""
+        dom = self.head if domain is None else float(domain)
+        d = torch.full((*s.shape[:-1], 1), dom, device=s.device, dtype=s.dtype)
+        g = self.net(torch.cat([s, a, d], -1)).float()
+        return (s.float() + self.delta_mean + self.delta_std * g).to(s.dtype)
 
     def residual(self, x: torch.Tensor) -> torch.Tensor:
         """x (B, H, obs+act) -> s_{t+1} - f(s_t, a_t) (B, H-1, obs), the model held fixed (no gradient
@@ -153,13 +171,21 @@ class TargetDynamics(nn.Module):
     def forward(self, x: torch.Tensor, k: torch.Tensor | None = None) -> torch.Tensor:
         return 0.5 * (self.residual(x).float() / self.sigma).pow(2).sum((1, 2))
 
-    def loss(self, src: tuple[torch.Tensor, ...], trg: tuple[torch.Tensor, ...]) -> torch.Tensor:
-        """Next-state MSE on source (d = 0) and target (d = 1) transitions; updates sigma from the target rows."""
-        l_src = (self.predict(src[0], src[1], 0.0) - src[2]).float().pow(2).mean()
-        r_trg = (self.predict(trg[0], trg[1], 1.0) - trg[2]).float()
+    def loss(self, src: tuple[torch.Tensor, ...], trg: tuple[torch.Tensor, ...] | None) -> torch.Tensor:
+        """Standardized next-state MSE on source (d = 0) and target (d = 1) transitions (``trg``
+        None: source only); updates sigma from the head's rows."""
+        def residuals(rows, domain):
+            return self.predict(rows[0], rows[1], domain).float() - rows[2].float()
+
+        r_src = residuals(src, 0.0)
+        loss = (r_src / self.delta_std).pow(2).mean()
+        r_head = r_src
+        if trg is not None:
+            r_head = residuals(trg, 1.0)
+            loss = loss + (r_head / self.delta_std).pow(2).mean()
         with torch.no_grad():
-            self.sigma.mul_(0.99).add_(0.01 * r_trg.pow(2).mean(0).sqrt().clamp_min(1e-4))
-        return l_src + r_trg.pow(2).mean()
+            self.sigma.mul_(0.99).add_(0.01 * r_head.pow(2).mean(0).sqrt().clamp_min(1e-4))
+        return loss
 
 
 class EnergySet(nn.Module):
@@ -185,7 +211,10 @@ class EnergySet(nn.Module):
                                 config.return_kernel_size, pc.n_groups, pc.n_timesteps)
         self.policy = PolicyEnergy(self.obs_dim, self.act_dim, config.hidden, config.policy_min_log_std,
                                    config.policy_max_log_std)
-        self.dynamics = TargetDynamics(self.obs_dim, self.act_dim, config.dynamics_hidden) if config.dynamics else None
+        self.dynamics = (TargetDynamics(self.obs_dim, self.act_dim, config.dynamics_hidden,
+                                        head=0.0 if config.dynamics_target_batch_size == 0 else 1.0,
+                                        standardize=config.dynamics_standardize)
+                         if config.dynamics else None)
         self._prior_cfg = dataclasses.asdict(pc)
 
     def metadata(self) -> dict:
@@ -273,6 +302,14 @@ def return_loss(energies: EnergySet, prior: TrajectoryPrior, x0: torch.Tensor, t
     return F.mse_loss(r.net(xk, k.float()), (target - r.ret_mean) / r.ret_std)
 
 
+def warmup_cosine(step: int, total: int, warmup: int = 200, final_ratio: float = 0.02) -> float:
+    """Learning-rate factor at ``step`` of ``total``: linear warm-up, then cosine decay to ``final_ratio``."""
+    if step < warmup:
+        return (step + 1) / warmup
+    progress = (step - warmup) / max(1, total - warmup)
+    return final_ratio + (1.0 - final_ratio) * 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
+
+
 def train_energies(
     source: SegmentDataset | Mapping[str, np.ndarray],
     target: SegmentDataset | Mapping[str, np.ndarray],
@@ -322,7 +359,17 @@ def train_energies(
     all_ret = torch.cat([key(src), key(trg)])
     es.ret.ret_mean.fill_(float(all_ret.mean()))
     es.ret.ret_std.fill_(float(all_ret.std().clamp_min(1e-6)))
-    opt = torch.optim.Adam(es.parameters(), lr=ec.lr, weight_decay=ec.weight_decay)
+    if es.dynamics is not None and ec.dynamics_standardize:
+        es.dynamics.fit_delta(src.obs, src.next_obs)
+    dyn_group = es.dynamics is not None and ec.dynamics_lr is not None
+    if dyn_group:  # its own learning rate, no weight decay, warm-up + cosine: a regression trained to precision
+        dyn_ids = {id(p) for p in es.dynamics.parameters()}
+        opt = torch.optim.Adam([
+            {"params": [p for p in es.parameters() if id(p) not in dyn_ids]},
+            {"params": list(es.dynamics.parameters()), "lr": ec.dynamics_lr, "weight_decay": 0.0},
+        ], lr=ec.lr, weight_decay=ec.weight_decay)
+    else:
+        opt = torch.optim.Adam(es.parameters(), lr=ec.lr, weight_decay=ec.weight_decay)
     gen = torch.Generator(device=device)
     gen.manual_seed(config.seed + 1)
     ckpt_path = os.path.join(run_dir, "energies_ckpt.pt")
@@ -362,8 +409,12 @@ def train_energies(
         loss = l_dom + l_ret + l_pol
         l_dyn = torch.zeros((), device=device)
         if es.dynamics is not None:
-            db = ec.dynamics_batch_size
-            l_dyn = es.dynamics.loss(src.sample_transitions(db, gen), trg.sample_transitions(db, gen))
+            tb = ec.dynamics_batch_size if ec.dynamics_target_batch_size is None else ec.dynamics_target_batch_size
+            if dyn_group:
+                opt.param_groups[1]["lr"] = ec.dynamics_lr * warmup_cosine(step, total)
+            with torch.autocast(device.type, torch.bfloat16, enabled=ec.dynamics_dtype == "bfloat16"):
+                l_dyn = es.dynamics.loss(src.sample_transitions(ec.dynamics_batch_size, gen),
+                                         trg.sample_transitions(tb, gen) if tb > 0 else None)
             loss = loss + l_dyn
         opt.zero_grad(set_to_none=True)
         loss.backward()
