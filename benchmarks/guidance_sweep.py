@@ -16,7 +16,7 @@ N is given (the target's dynamics gap).
 Settings: "TERMS@SCALE/CLIP[:KEY=VALUE,...]" with TERMS none/all/domain/return/policy, CLIP a number
 or none, and the keys form (score/mean/x0), norm (0/1: per-term gradient normalization), stop
 (unguided last steps), skip (unguided noisiest steps), temp (temperature), pull (the dynamics
-pull alpha); e.g. "all@1/1" (the paper's form), "all@0.1/0.05:form=x0,norm=1,stop=2", "none@0/1:pull=0.15".
+pull alpha), roll (the final in-order rollout beta); e.g. "all@1/1" (the paper's form), "all@0.1/0.05:form=x0,norm=1,stop=2", "none@0/1:pull=0.15".
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ DEFAULT_SETTINGS = ["none@0/1", "all@1/1", "all@0.1/1", "all@0.1/0.1",
                     "domain@0.03/0.05:form=x0,norm=1", "all@0.03/0.05:form=x0,norm=1,stop=2,skip=5"]
 _KEYS = {"form": ("form", str), "norm": ("normalize_terms", lambda v: v in ("1", "true")),
          "stop": ("stop_grad_steps", int), "skip": ("skip_noisiest", int), "temp": ("temperature", float),
-         "pull": ("dynamics_pull", float)}
+         "pull": ("dynamics_pull", float), "roll": ("dynamics_rollout", float)}
 
 
 def parse_setting(text: str, base: GuidanceConfig) -> GuidanceConfig:

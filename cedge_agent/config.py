@@ -237,6 +237,11 @@ class GuidanceConfig:
     # that dominates on CPU); compiles once per batch size; eager with a warning if it fails
     compile: bool = False
     dynamics_pull: float = 0.0
+    # After the last reverse step, a pass in time order: s_{t+1} += beta (f(s_t, a_t) - s_{t+1}) for
+    # t = 0 .. H-2, each from the already corrected s_t (the pull above moves all next states at once
+    # from the previous estimate of s_t, so even alpha = 1 leaves s_{t+1} != f(s_t, a_t)); beta = 1 is a
+    # rollout of f under the sampled actions. 0 = off.
+    dynamics_rollout: float = 0.0
 
     def __post_init__(self) -> None:
         weight = number(0, 1e6)
@@ -247,6 +252,7 @@ class GuidanceConfig:
             "normalize_terms": boolean, "stop_grad_steps": integer(0, 1000), "skip_noisiest": integer(0, 1000),
             "temperature": number(0, 10), "policy_state_grad": boolean,
             "n_candidates": integer(1, 4096), "dtype": DTYPE, "compile": boolean, "dynamics_pull": number(0, 1),
+            "dynamics_rollout": number(0, 1),
         })
 
     @classmethod
@@ -323,7 +329,7 @@ def diffuser_guidance(robot: str, base: GuidanceConfig) -> GuidanceConfig:
     return dataclasses.replace(
         base, use_domain=False, use_return=True, use_policy=False, lambda_return=1.0, form="mean",
         guidance_scale=scale, guidance_clip=None, normalize_terms=False, stop_grad_steps=stop, skip_noisiest=0,
-        temperature=1.0, dynamics_pull=0.0,  # the baseline as published: no target dynamics model
+        temperature=1.0, dynamics_pull=0.0, dynamics_rollout=0.0,  # the baseline as published: no dynamics model
     )
 
 
@@ -386,7 +392,9 @@ def make_config(preset: str = "paper", robot: str = "HalfCheetah", seed: int = 0
         # held-out source states 0.37 -> ~0.25 for about the same time per step.
         energy = dataclasses.replace(energy, dynamics=True, dynamics_batch_size=2_048, dynamics_target_batch_size=0,
                                      dynamics_standardize=True, dynamics_lr=3e-3, dynamics_dtype="bfloat16")
-        guidance = dataclasses.replace(guidance, dynamics_pull=0.6)
+        # A final in-order rollout of f (HalfCheetah-gravity-0.5, 1,024 segments: guided RMSE 0.275 with the
+        # pull alone -> 0.198, the domain-filtered 0.164, against a gap of 0.136).
+        guidance = dataclasses.replace(guidance, dynamics_pull=0.6, dynamics_rollout=1.0)
     elif preset == "smoke":
         prior = dataclasses.replace(
             prior, base_channels=8, time_emb_dim=8, n_groups=4, steps=60, batch_size=32,

@@ -155,7 +155,8 @@ def preset_config(preset: str, task: str, seed: int = 0) -> PipelineConfig:
             data=DataConfig(source_transitions=200_000),
             cedge=cedge,
             reward=RewardConfig(steps=5_000, log_every=500, checkpoint_every=2_500, seed=seed),
-            synthetic=SyntheticConfig(budget_transitions=200_000, first_stage="dynamics", seed=seed),
+            # the paper's domain filter: after the dynamics rollout every kept segment obeys f (E4 = 0)
+            synthetic=SyntheticConfig(budget_transitions=200_000, seed=seed),
             iql=dataclasses.replace(IQLConfig(), max_steps=30_000, seed=seed, **_iql_intervals(30_000, 6)),
             td3bc=TD3BCConfig(max_steps=30_000, seed=seed, **_iql_intervals(30_000, 6)),
             dara=DARAConfig(steps=5_000, ckpt_every=1_000, seed=seed),
@@ -375,8 +376,9 @@ class RunSpec:
 
 
 def uses_dynamics_model(spec: RunSpec, config: PipelineConfig) -> bool:
-    """Whether the run's planner or synthetic data use the target dynamics model (pull or E4 filter)."""
-    pull = spec.method in ("cedge-planner", "cedge-policy", "diffuser") and config.cedge.guidance.dynamics_pull > 0
+    """Whether the run's planner or synthetic data use the target dynamics model (pull, rollout or E4 filter)."""
+    g = config.cedge.guidance
+    pull = spec.method in ("cedge-planner", "cedge-policy", "diffuser") and (g.dynamics_pull > 0 or g.dynamics_rollout > 0)
     return pull or (spec.method == "cedge-policy" and config.synthetic.first_stage == "dynamics")
 
 
@@ -389,7 +391,7 @@ def run_label(spec: RunSpec, config: PipelineConfig) -> str:
 def _without_dynamics(config: PipelineConfig) -> PipelineConfig:
     cedge = config.cedge
     cedge = dataclasses.replace(cedge, energy=dataclasses.replace(cedge.energy, dynamics=False),
-                                guidance=dataclasses.replace(cedge.guidance, dynamics_pull=0.0))
+                                guidance=dataclasses.replace(cedge.guidance, dynamics_pull=0.0, dynamics_rollout=0.0))
     return dataclasses.replace(config, cedge=cedge, synthetic=dataclasses.replace(config.synthetic, first_stage="domain"))
 
 
@@ -420,11 +422,12 @@ def check_task_config(config: PipelineConfig, task: str) -> None:
     from cedge_agent.config import robot_of
 
     needs = [f for f, on in (("cedge.guidance.dynamics_pull", config.cedge.guidance.dynamics_pull > 0),
+                             ("cedge.guidance.dynamics_rollout", config.cedge.guidance.dynamics_rollout > 0),
                              ("synthetic.first_stage=dynamics", config.synthetic.first_stage == "dynamics")) if on]
     if needs and not config.cedge.energy.dynamics:
         raise ValueError(f"{' and '.join(needs)} need the target dynamics model, but cedge.energy.dynamics is false; "
-                         "set cedge.energy.dynamics=true, or turn both off: cedge.guidance.dynamics_pull=0 "
-                         "synthetic.first_stage=domain")
+                         "set cedge.energy.dynamics=true, or turn them off: cedge.guidance.dynamics_pull=0 "
+                         "cedge.guidance.dynamics_rollout=0 synthetic.first_stage=domain")
     robot = robot_of(task)
     if config.cedge.robot != robot:
         raise ValueError(f"cedge.robot={config.cedge.robot!r} contradicts the task {task} (a {robot}); "

@@ -83,9 +83,11 @@ class GuidedSampler:
         if g.temperature < 0:
             raise ValueError(f"guidance.temperature must be >= 0, got {g.temperature}")
         self.dynamics = dynamics if g.dynamics_pull > 0 else None
-        if g.dynamics_pull > 0 and dynamics is None:
-            raise ValueError(f"guidance.dynamics_pull={g.dynamics_pull:g} needs energies trained with a dynamics model; "
-                             "retrain them with --set cedge.energy.dynamics=true or set cedge.guidance.dynamics_pull=0")
+        self.rollout_model = dynamics if g.dynamics_rollout > 0 else None
+        for name, value in (("dynamics_pull", g.dynamics_pull), ("dynamics_rollout", g.dynamics_rollout)):
+            if value > 0 and dynamics is None:
+                raise ValueError(f"guidance.{name}={value:g} needs energies trained with a dynamics model; retrain them "
+                                 f"with --set cedge.energy.dynamics=true or set cedge.guidance.{name}=0")
         T = schedule.n_timesteps
         self.guided_steps = frozenset(k for k in self.steps
                                       if self.active and g.stop_grad_steps < k <= T - g.skip_noisiest)
@@ -205,6 +207,17 @@ class GuidedSampler:
             x[:, 0, : self.obs_dim] = first_obs
         return x
 
+    def _rollout(self, x: torch.Tensor) -> torch.Tensor:
+        """The final pass of ``dynamics_rollout`` beta, in time order (the first state and the actions
+        stay as sampled)."""
+        od, beta = self.obs_dim, self.guidance.dynamics_rollout
+        x = x.clone()
+        for t in range(self.horizon - 1):
+            with self._autocast():
+                pred = self.rollout_model.predict(x[:, t, :od], x[:, t, od:]).float()
+            x[:, t + 1, :od] += beta * (pred - x[:, t + 1, :od])
+        return x
+
     def _compiled_step(self, *args: Any) -> torch.Tensor:
         """The compiled step; if compilation fails, warn once and sample eagerly from then on."""
         if self._step_fn is None:  # an earlier step of this call already fell back
@@ -270,6 +283,8 @@ class GuidedSampler:
                 noise = torch.randn((n, H, C), generator=generator, device=dev) if k > 1 else zeros
                 x = self._compiled_step(x, self._levels[k], known_ch, free, self._coef_t[k], noise, first_obs,
                                         k in self.guided_steps)
+        if self.rollout_model is not None:
+            x = self._rollout(x)
         out = SampleOutput(x)
         if return_energies:
             out.energies = self.evaluate_energies(x, 0)
