@@ -55,7 +55,7 @@ def main() -> None:
         for text in args.settings:
             ranked = text != "prior"
             # the saved pull applies only where a setting asks for it (pull=...): "prior" and "none@..." are unguided
-            fields = dict(dtype=args.dtype, n_candidates=args.candidates, compile=False, dynamics_pull=0.0)
+            fields = dict(dtype=args.dtype, n_candidates=args.candidates, compile=False, dynamics_pull=0.0, dynamics_rollout=0.0)
             guidance = (parse_setting(text, dataclasses.replace(base.guidance, **fields)) if ranked
                         else dataclasses.replace(base.guidance, **fields))
             planner = CEDGEPlanner(base.prior, base.energies if ranked else None, guidance, base.action_space,

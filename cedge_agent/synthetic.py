@@ -454,7 +454,8 @@ def sampler_fns(
                          "retrain them with --set cedge.energy.dynamics=true or use synthetic.first_stage=domain")
     guided = GuidedSampler.from_models(prior, energies, g)
     # the unguided sampler only feeds the one-off quality report: never worth a compilation
-    unguided = GuidedSampler.from_models(prior, None, dataclasses.replace(g, compile=False, dynamics_pull=0.0))
+    unguided = GuidedSampler.from_models(prior, None, dataclasses.replace(g, compile=False, dynamics_pull=0.0,
+                                                                    dynamics_rollout=0.0))
     norm = prior.normalizer.to(prior.device)
     od = prior.obs_dim
     low = torch.as_tensor(np.broadcast_to(np.asarray(action_low, np.float32), (prior.act_dim,)).copy(), device=prior.device)
