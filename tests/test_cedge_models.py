@@ -331,3 +331,43 @@ def test_target_dynamics_learns_each_world_scores_segments_and_round_trips(tmp_p
     assert back.content_hash() == es.content_hash()
     torch.testing.assert_close(back.dynamics(xt[:5]), es.dynamics(xt[:5]))
     assert torch.all(back.dynamics.sigma < 0.5)  # the residual RMS was measured, not left at 1
+
+
+def test_source_dynamics_recipe_standardizes_the_change_and_reads_the_source_head(tmp_path):
+    import dataclasses as dc
+
+    from cedge_agent.config import energy_dict
+
+    # the recipe of the cpu preset at toy scale: no target rows, so E4 and the pull read the source head
+    src, trg = toy_dynamics_dataset(0.0, seed=0), toy_dynamics_dataset(0.3, seed=1)
+    cfg = make_config("smoke", "HalfCheetah")
+    recipe = dict(dynamics=True, dynamics_hidden=64, dynamics_batch_size=512, dynamics_target_batch_size=0,
+                  dynamics_standardize=True, dynamics_lr=3e-3, dynamics_dtype="bfloat16")
+    cfg = dc.replace(cfg, energy=dc.replace(cfg.energy, steps=400, lr=1e-3, **recipe))
+    assert set(recipe) <= set(energy_dict(cfg.energy))  # non-default recipe fields enter the config's identity
+    prior = train_prior(src, cfg, str(tmp_path / "p"), steps=5, progress=False)
+    es = train_energies(src, trg, prior, cfg, str(tmp_path / "e"), progress=False)
+    f, norm = es.dynamics, prior.normalizer
+    assert f.head == 0.0
+    ds = SegmentDataset(src, prior.horizon, norm)
+    change = ds.next_obs - ds.obs
+    torch.testing.assert_close(f.delta_mean, change.mean(0))
+    torch.testing.assert_close(f.delta_std, change.std(0))
+    s = torch.linspace(-1.5, 1.5, 31)[:, None]
+    a = torch.linspace(-1, 1, 31)[:, None]
+    with torch.no_grad():
+        pred = norm.unnormalize(f.predict(norm.normalize(s), a))
+    assert (pred - (s + 0.1 * a)).abs().mean().item() < 0.05  # the source world, not the target's shift
+    back = EnergySet.load(str(tmp_path / "e" / "energies"), prior)
+    assert back.content_hash() == es.content_hash() and back.dynamics.head == 0.0
+    torch.testing.assert_close(back.dynamics.delta_std, f.delta_std)
+
+
+def test_warmup_cosine_schedule_closed_form():
+    from cedge_agent.energies import warmup_cosine
+
+    assert warmup_cosine(0, 1000, warmup=100) == pytest.approx(0.01)
+    assert warmup_cosine(99, 1000, warmup=100) == pytest.approx(1.0)
+    assert warmup_cosine(100, 1000, warmup=100) == pytest.approx(1.0)
+    assert warmup_cosine(550, 1000, warmup=100, final_ratio=0.02) == pytest.approx(0.02 + 0.98 * 0.5)
+    assert warmup_cosine(1000, 1000, warmup=100, final_ratio=0.02) == pytest.approx(0.02)

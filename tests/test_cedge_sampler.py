@@ -244,10 +244,13 @@ def test_bad_first_obs_shape_is_a_clear_error():
 
 
 class _AffineDynamics(torch.nn.Module):
-    """s' = 2 s + a + 1: a dynamics model with a closed form, in TargetDynamics' residual interface."""
+    """s' = 2 s + a + 1: a dynamics model with a closed form, in TargetDynamics' interface."""
+
+    def predict(self, s, a):
+        return 2 * s + a + 1
 
     def residual(self, x):
-        return x[:, 1:, :1] - (2 * x[:, :-1, :1] + x[:, :-1, 1:] + 1)
+        return x[:, 1:, :1] - self.predict(x[:, :-1, :1], x[:, :-1, 1:])
 
 
 @pytest.mark.parametrize("alpha", [1.0, 0.5])
@@ -268,6 +271,27 @@ def test_dynamics_pull_moves_next_states_toward_the_model_from_the_known_first_s
     torch.testing.assert_close(unpulled.sample(first_obs=s0).trajectories[:, 1:, 0], torch.zeros(3, 2))
 
 
+@pytest.mark.parametrize("beta", [1.0, 0.5])
+def test_dynamics_rollout_steps_each_state_from_the_corrected_one_before_it(beta):
+    # zero denoiser, no pull: the sampled next states are 0 and the actions 0, so the in-order pass
+    # gives s_1 = beta f(s_0) and s_2 = beta f(s_1) from the corrected s_1 (the all-at-once pull
+    # would give s_2 = beta f(0) = beta); beta = 1 is a rollout of f: s_{t+1} = f(s_t, a_t) exactly
+    sched = CosineSchedule(4)
+    g = GuidanceConfig(temperature=0.0, guidance_clip=None, dynamics_rollout=beta)
+    sampler = GuidedSampler(_zero_denoiser, sched, 3, 1, 1, None, g, dynamics=_AffineDynamics())
+    s0 = torch.tensor([[0.5], [-1.0], [3.0]])
+    out = sampler.sample(first_obs=s0).trajectories
+    s1 = beta * (2 * s0[:, 0] + 1)
+    torch.testing.assert_close(out[:, 0, 0], s0[:, 0])
+    torch.testing.assert_close(out[:, :, 1], torch.zeros(3, 3))  # the actions stay as sampled
+    torch.testing.assert_close(out[:, 1, 0], s1)
+    torch.testing.assert_close(out[:, 2, 0], beta * (2 * s1 + 1))
+    if beta == 1.0:
+        torch.testing.assert_close(_AffineDynamics().residual(out), torch.zeros(3, 2, 1))
+
+
 def test_dynamics_pull_without_a_model_is_refused_naming_the_fix():
     with pytest.raises(ValueError, match="cedge.energy.dynamics=true"):
         GuidedSampler(_zero_denoiser, CosineSchedule(4), 2, 1, 1, None, GuidanceConfig(dynamics_pull=0.3))
+    with pytest.raises(ValueError, match="dynamics_rollout=0"):
+        GuidedSampler(_zero_denoiser, CosineSchedule(4), 2, 1, 1, None, GuidanceConfig(dynamics_rollout=1.0))
