@@ -9,7 +9,9 @@ with guidance h = -grad E, E = l1 E1 + l2 E2 + l3 E3 (enabled terms only), enter
 mean as rho sigma_k^2 h (``mean``, classifier guidance), or moving x0_hat by rho h with h taken at
 x0_hat (``x0``). x_T = temperature * z. With ``dynamics_pull`` alpha > 0 a target dynamics model f moves the clean
 estimate's next states toward its predictions at every step, x0_hat[t+1, s] += alpha (f(x0_hat[t])
-- x0_hat[t+1, s]), after the x0-form guidance. When ``first_obs`` is given, x[:, 0, :obs] is set to it
+- x0_hat[t+1, s]), after the x0-form guidance; with ``dynamics_rollout`` beta > 0 the final sample
+gets one more pass in time order, x[t+1, s] += beta (f(x[t]) - x[t+1, s]) for t = 0..H-2, each from
+the already corrected state (beta = 1: a rollout of f under the sampled actions). When ``first_obs`` is given, x[:, 0, :obs] is set to it
 before the first step and after every update (the known entries get no guidance and are excluded
 from the norms).
 
