@@ -386,15 +386,15 @@ def make_config(preset: str = "paper", robot: str = "HalfCheetah", seed: int = 0
         # alone among the settings measured it makes guided (and filtered) samples more physical than
         # the prior's own: target-dynamics RMSE 0.471 -> 0.335, 0.489 -> 0.323, 0.158 -> 0.131 with
         # the setting above (docs/RESULTS.md, docs/results/guidance_sweep_*_dynamics.txt).
-        # Its recipe (benchmarks/dynamics_probe.py, HalfCheetah-gravity-0.5): a source model (no target
-        # rows, see dynamics_target_batch_size), the change standardized, 2,048 transitions per step in
-        # bfloat16, lr 3e-3 with warm-up and cosine decay: RMSE against the true target simulator on
-        # held-out source states 0.37 -> ~0.25 for about the same time per step.
-        energy = dataclasses.replace(energy, dynamics=True, dynamics_batch_size=2_048, dynamics_target_batch_size=0,
-                                     dynamics_standardize=True, dynamics_lr=3e-3, dynamics_dtype="bfloat16")
-        # A final in-order rollout of f (HalfCheetah-gravity-0.5, 1,024 segments: guided RMSE 0.275 with the
-        # pull alone -> 0.198, the domain-filtered 0.164, against a gap of 0.136).
-        guidance = dataclasses.replace(guidance, dynamics_pull=0.6, dynamics_rollout=1.0)
+        energy = dataclasses.replace(energy, dynamics=True)
+        # Kept at the stop-21 model and pull. Measured and not adopted (docs/RESULTS.md): a source
+        # dynamics model trained to precision (dynamics_target_batch_size=0, dynamics_standardize,
+        # dynamics_lr=3e-3, bfloat16, 2,048 rows) with a full rollout (dynamics_rollout=1) makes the
+        # synthetic transitions far more physical by one-step RMSE (HalfCheetah-gravity-0.5 0.290 ->
+        # 0.182; Hopper-gravity-0.5 0.107 -> 0.056) but they follow the SOURCE physics, and the
+        # policies trained on them fell (30 episodes: 52.1 -> 39.5, cheetahs flipping in the
+        # half-gravity world; Hopper 24.8 -> 9.8).
+        guidance = dataclasses.replace(guidance, dynamics_pull=0.6)
     elif preset == "smoke":
         prior = dataclasses.replace(
             prior, base_channels=8, time_emb_dim=8, n_groups=4, steps=60, batch_size=32,

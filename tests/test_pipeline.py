@@ -278,9 +278,10 @@ def test_dynamics_pull_marks_the_label_and_run_dir_and_the_none_ablation_turns_i
     assert cfg.cedge.guidance.dynamics_pull == 0.5 and cfg.cedge.energy.dynamics
     assert run_label(spec, cfg) == "cedge-planner+dyn"
     assert spec.default_run_dir("runs", run_label(spec, cfg)).endswith("cedge-planner_dyn-cpu-seed0")
-    assert run_label(spec, resolve_config(spec, ["cedge.guidance.dynamics_pull=0"])) == "cedge-planner+dyn"  # the rollout
+    assert run_label(spec, resolve_config(spec, ["cedge.guidance.dynamics_pull=0"])) == "cedge-planner"
+    roll = ["cedge.guidance.dynamics_pull=0", "cedge.guidance.dynamics_rollout=1"]
+    assert run_label(spec, resolve_config(spec, roll)) == "cedge-planner+dyn"  # the rollout alone uses the model
     off = ["cedge.guidance.dynamics_pull=0", "cedge.guidance.dynamics_rollout=0"]
-    assert run_label(spec, resolve_config(spec, off)) == "cedge-planner"
     iql = RunSpec(task="HalfCheetah-gravity-0.5", method="iql", preset="cpu")
     assert run_label(iql, resolve_config(iql, pull)) == "iql[source+target]"
     # the cpu preset pulls; its unguided ablation and the Diffuser baseline do not (nor train the model)
@@ -297,5 +298,5 @@ def test_dynamics_pull_marks_the_label_and_run_dir_and_the_none_ablation_turns_i
     assert diffuser.cedge.guidance.dynamics_rollout == 0.0
     policy = RunSpec(task="Hopper-gravity-0.5", method="cedge-policy", preset="cpu")
     assert run_label(policy, resolve_config(policy)) == "cedge-policy+dyn"
-    e4_only = resolve_config(policy, off + ["synthetic.first_stage=dynamics"])
+    e4_only = resolve_config(policy, off)
     assert run_label(policy, e4_only) == "cedge-policy+dyn"  # the E4 filter alone uses the model too
