@@ -17,8 +17,8 @@ energies (B,); lower is better. Guidance uses h = -grad_x E.
   sampling; the target is standardized and E2 is reported back in reward units.
 - Dynamics E4(tau) = sum_{t<H-1} ||(s_{t+1} - f(s_t, a_t)) / sigma||^2 / 2 (only with
   ``EnergyConfig.dynamics``): f is a target dynamics model trained on source and target
-  transitions with the domain as an input (read at "target"), sigma its per-dimension residual RMS
-  on target transitions. Unlike E1 (a density ratio, blind to the prior's own physics error) it
+  transitions with the domain as an input (read at "target"; with ``dynamics_target_batch_size=0``
+  a source model, read at "source"), sigma its per-dimension residual RMS on the rows of that head. Unlike E1 (a density ratio, blind to the prior's own physics error) it
   scores how well a segment obeys the target physics as the data show it; guidance uses it through
   GuidanceConfig.dynamics_pull.
 - Policy E3(tau) = -sum_t log pi(a_t|s_t): a Gaussian behaviour policy fitted to source (s, a) by
