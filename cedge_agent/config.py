@@ -140,10 +140,9 @@ class EnergyConfig:
     dynamics_hidden: int = 512  # three hidden layers
     dynamics_batch_size: int = 256  # source transitions per step (and target ones, unless set below)
     # target transitions per step; 0: a source dynamics model (E4 and the pull read its source head).
-    # Measured on HalfCheetah-gravity-0.5 and friction-0.1 (benchmarks/dynamics_probe.py): on the
-    # source-like states the prior generates, every correction fitted on the 5,000 target
-    # transitions (the domain input, a constant, a linear map, a small MLP) raised the error against
-    # the true target simulator over the source model's own
+    # On the states the prior generates (benchmarks/dynamics_probe.py, the dev tasks) a source model
+    # predicts the target world better than a target head does (HalfCheetah-gravity-0.5 0.166 against
+    # 0.199), yet the policies trained on its samples were worse (docs/RESULTS.md)
     dynamics_target_batch_size: int | None = None
     dynamics_standardize: bool = False  # learn the one-step change standardized per dimension
     dynamics_lr: float | None = None  # its own Adam group: this lr, no weight decay, warm-up + cosine
