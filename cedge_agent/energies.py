@@ -46,10 +46,12 @@ from cedge_agent.checkpoints import (
 )
 from cedge_agent.config import CEDGEConfig, EnergyConfig, energy_dict
 from cedge_agent.data import SegmentDataset
-from cedge_agent.diffusion import TrajectoryPrior, normalize_ident, first_state_mask
+from cedge_agent.diffusion import TrajectoryPrior, first_state_mask, lr_factor, normalize_ident
 from cedge_agent.nets import GaussianPolicy, HalfUnet, mlp
 
 ENERGY_JSON, ENERGY_TENSORS = "energies.json", "energies.safetensors"
+# the dynamics model's own schedule (with energy.dynamics_lr): warm-up steps, then cosine to this share of the lr
+DYNAMICS_WARMUP, DYNAMICS_LR_FINAL = 200, 0.02
 
 
 class DomainEnergy(nn.Module):
@@ -302,14 +304,6 @@ def return_loss(energies: EnergySet, prior: TrajectoryPrior, x0: torch.Tensor, t
     return F.mse_loss(r.net(xk, k.float()), (target - r.ret_mean) / r.ret_std)
 
 
-def warmup_cosine(step: int, total: int, warmup: int = 200, final_ratio: float = 0.02) -> float:
-    """Learning-rate factor at ``step`` of ``total``: linear warm-up, then cosine decay to ``final_ratio``."""
-    if step < warmup:
-        return (step + 1) / warmup
-    progress = (step - warmup) / max(1, total - warmup)
-    return final_ratio + (1.0 - final_ratio) * 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
-
-
 def train_energies(
     source: SegmentDataset | Mapping[str, np.ndarray],
     target: SegmentDataset | Mapping[str, np.ndarray],
@@ -362,6 +356,7 @@ def train_energies(
     if es.dynamics is not None and ec.dynamics_standardize:
         es.dynamics.fit_delta(src.obs, src.next_obs)
     dyn_group = es.dynamics is not None and ec.dynamics_lr is not None
+    tb = ec.dynamics_batch_size if ec.dynamics_target_batch_size is None else ec.dynamics_target_batch_size
     if dyn_group:  # its own learning rate, no weight decay, warm-up + cosine: a regression trained to precision
         dyn_ids = {id(p) for p in es.dynamics.parameters()}
         opt = torch.optim.Adam([
@@ -409,9 +404,8 @@ def train_energies(
         loss = l_dom + l_ret + l_pol
         l_dyn = torch.zeros((), device=device)
         if es.dynamics is not None:
-            tb = ec.dynamics_batch_size if ec.dynamics_target_batch_size is None else ec.dynamics_target_batch_size
             if dyn_group:
-                opt.param_groups[1]["lr"] = ec.dynamics_lr * warmup_cosine(step, total)
+                opt.param_groups[1]["lr"] = ec.dynamics_lr * lr_factor(step, total, DYNAMICS_WARMUP, DYNAMICS_LR_FINAL)
             with torch.autocast(device.type, torch.bfloat16, enabled=ec.dynamics_dtype == "bfloat16"):
                 l_dyn = es.dynamics.loss(src.sample_transitions(ec.dynamics_batch_size, gen),
                                          trg.sample_transitions(tb, gen) if tb > 0 else None)

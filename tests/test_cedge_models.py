@@ -362,12 +362,3 @@ def test_source_dynamics_recipe_standardizes_the_change_and_reads_the_source_hea
     assert back.content_hash() == es.content_hash() and back.dynamics.head == 0.0
     torch.testing.assert_close(back.dynamics.delta_std, f.delta_std)
 
-
-def test_warmup_cosine_schedule_closed_form():
-    from cedge_agent.energies import warmup_cosine
-
-    assert warmup_cosine(0, 1000, warmup=100) == pytest.approx(0.01)
-    assert warmup_cosine(99, 1000, warmup=100) == pytest.approx(1.0)
-    assert warmup_cosine(100, 1000, warmup=100) == pytest.approx(1.0)
-    assert warmup_cosine(550, 1000, warmup=100, final_ratio=0.02) == pytest.approx(0.02 + 0.98 * 0.5)
-    assert warmup_cosine(1000, 1000, warmup=100, final_ratio=0.02) == pytest.approx(0.02)

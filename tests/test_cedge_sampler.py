@@ -253,22 +253,26 @@ class _AffineDynamics(torch.nn.Module):
         return x[:, 1:, :1] - self.predict(x[:, :-1, :1], x[:, :-1, 1:])
 
 
+def _sample_affine(**guidance):
+    """Noise-free samples of the zero denoiser (H = 3, 1-dim state and action) from three first
+    states, with _AffineDynamics as the model: (first states (3, 1), trajectories (3, 3, 2))."""
+    g = GuidanceConfig(temperature=0.0, guidance_clip=None, **guidance)
+    sampler = GuidedSampler(_zero_denoiser, CosineSchedule(4), 3, 1, 1, None, g, dynamics=_AffineDynamics())
+    s0 = torch.tensor([[0.5], [-1.0], [3.0]])
+    return s0, sampler.sample(first_obs=s0).trajectories
+
+
 @pytest.mark.parametrize("alpha", [1.0, 0.5])
 def test_dynamics_pull_moves_next_states_toward_the_model_from_the_known_first_state(alpha):
     # zero denoiser: x0_hat = 0, so at k = 1 (where x_0 = x0_hat exactly) the pulled estimate is the
     # sample: actions 0, s_1 = alpha f(s_0, 0) with s_0 the inpainted first state, and s_2 = alpha
     # f(0, 0) = alpha (each next state pulled from the denoised state before it, all at once)
-    sched = CosineSchedule(4)
-    g = GuidanceConfig(temperature=0.0, guidance_clip=None, dynamics_pull=alpha)
-    sampler = GuidedSampler(_zero_denoiser, sched, 3, 1, 1, None, g, dynamics=_AffineDynamics())
-    s0 = torch.tensor([[0.5], [-1.0], [3.0]])
-    out = sampler.sample(first_obs=s0).trajectories
+    s0, out = _sample_affine(dynamics_pull=alpha)
     torch.testing.assert_close(out[:, 0, 0], s0[:, 0])
     torch.testing.assert_close(out[:, :, 1], torch.zeros(3, 3))  # actions are not pulled
     torch.testing.assert_close(out[:, 1, 0], alpha * (2 * s0[:, 0] + 1))
     torch.testing.assert_close(out[:, 2, 0], torch.full((3,), alpha))
-    unpulled = GuidedSampler(_zero_denoiser, sched, 3, 1, 1, None, GuidanceConfig(temperature=0.0, guidance_clip=None))
-    torch.testing.assert_close(unpulled.sample(first_obs=s0).trajectories[:, 1:, 0], torch.zeros(3, 2))
+    torch.testing.assert_close(_sample_affine()[1][:, 1:, 0], torch.zeros(3, 2))  # unpulled
 
 
 @pytest.mark.parametrize("beta", [1.0, 0.5])
@@ -276,11 +280,7 @@ def test_dynamics_rollout_steps_each_state_from_the_corrected_one_before_it(beta
     # zero denoiser, no pull: the sampled next states are 0 and the actions 0, so the in-order pass
     # gives s_1 = beta f(s_0) and s_2 = beta f(s_1) from the corrected s_1 (the all-at-once pull
     # would give s_2 = beta f(0) = beta); beta = 1 is a rollout of f: s_{t+1} = f(s_t, a_t) exactly
-    sched = CosineSchedule(4)
-    g = GuidanceConfig(temperature=0.0, guidance_clip=None, dynamics_rollout=beta)
-    sampler = GuidedSampler(_zero_denoiser, sched, 3, 1, 1, None, g, dynamics=_AffineDynamics())
-    s0 = torch.tensor([[0.5], [-1.0], [3.0]])
-    out = sampler.sample(first_obs=s0).trajectories
+    s0, out = _sample_affine(dynamics_rollout=beta)
     s1 = beta * (2 * s0[:, 0] + 1)
     torch.testing.assert_close(out[:, 0, 0], s0[:, 0])
     torch.testing.assert_close(out[:, :, 1], torch.zeros(3, 3))  # the actions stay as sampled
