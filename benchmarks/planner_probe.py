@@ -26,13 +26,13 @@ import torch
 import odrl_envs  # noqa: F401  (registers the worlds)
 from cedge_agent import CEDGEPlanner
 from guidance_sweep import parse_setting
-from odrl_envs.evaluation import deterministic_returns
+from odrl_envs.evaluation import rollout_returns
 from odrl_envs.scores import normalized_score
 
 
 def episode_score(planner: CEDGEPlanner, task: str, seed: int) -> float:
     planner.set_seed(seed)
-    return float(normalized_score(task, deterministic_returns(planner, task, episodes=1, seed=seed)[0]))
+    return float(normalized_score(task, rollout_returns(planner, task, episodes=1, seed=seed)[0]))
 
 
 def main() -> None:

@@ -451,9 +451,9 @@ def evaluate_policy_in_env(
     Returns mean/std return and, when the task has a reference score, the normalized score.
     Episodes are seeded seed, seed+1, ...
     """
-    from odrl_envs.evaluation import deterministic_returns
+    from odrl_envs.evaluation import rollout_returns
 
-    returns = deterministic_returns(policy, env, n_episodes, seed)
+    returns = rollout_returns(policy, env, n_episodes, seed)
     out = {"eval_return_mean": float(np.mean(returns)), "eval_return_std": float(np.std(returns))}
     task = task or (env if isinstance(env, str) else None)
     if task is not None:

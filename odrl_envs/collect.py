@@ -1,6 +1,7 @@
 """Command line for building the project's data: behaviour policies, source and target datasets.
 
     python -m odrl_envs.collect behaviour --robot HalfCheetah
+    python -m odrl_envs.collect policies
     python -m odrl_envs.collect source --robot HalfCheetah --transitions 1000000
     python -m odrl_envs.collect target --task HalfCheetah-gravity-0.5 --transitions 5000
 
@@ -28,15 +29,29 @@ def _behaviour(args) -> int:
     from odrl_envs.datasets.behaviour import BehaviourConfig, train_behaviour
 
     torch.set_num_threads(args.threads)
-    config = BehaviourConfig(robot=args.robot, seed=args.seed, max_timesteps=args.max_timesteps)
+    if args.select == "data":
+        config = BehaviourConfig.matching_d4rl(args.robot, seed=args.seed, max_timesteps=args.max_timesteps)
+    else:
+        config = BehaviourConfig(robot=args.robot, seed=args.seed, max_timesteps=args.max_timesteps)
     run_dir = args.run_dir or os.path.join(".behaviour_runs", f"{args.robot}-seed{args.seed}")
     record = train_behaviour(config, run_dir, export_dir=args.export_dir)
     print(
-        f"{args.robot}: medium policy at {record['timesteps']} steps, deterministic return "
+        f"{args.robot}: medium policy at {record['timesteps']} steps, {record['config']['eval_actions']} return "
         f"{sum(record['eval_returns']) / len(record['eval_returns']):.1f}, normalized score "
         f"{record['eval_normalized_score']:.1f} (D4RL reference); written to "
         f"{args.export_dir or 'the package policies/' + args.robot}"
     )
+    return 0
+
+
+def _policies(args) -> int:
+    import torch
+
+    from odrl_envs.datasets.behaviour import format_policy_table, policy_table_row, shipped_robots
+
+    torch.set_num_threads(args.threads)
+    robots = args.robots or shipped_robots()
+    print(format_policy_table([policy_table_row(r, data_transitions=args.transitions) for r in robots]))
     return 0
 
 
@@ -134,7 +149,16 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--run-dir", default=None, help="checkpoints and logs (default .behaviour_runs/ROBOT-seedN)")
     b.add_argument("--export-dir", default=None, help="where the finished policy goes (default: inside the package)")
     b.add_argument("--threads", type=_THREADS, default=1, help="torch CPU threads")
+    b.add_argument("--select", choices=["deterministic", "data"], default="deterministic",
+                   help="deterministic: stop when the mean-action score is medium [35, 65]; data: when the "
+                        "sampled-action score (what the data hold) reaches D4RL's medium-v2 dataset score +- 8")
     b.set_defaults(func=_behaviour)
+
+    pol = sub.add_parser("policies", help="measure the shipped behaviour policies (the README's table)")
+    pol.add_argument("--robots", nargs="+", default=None, choices=["HalfCheetah", "Hopper", "Walker2d", "Ant"])
+    pol.add_argument("--transitions", type=_COUNT, default=20_000, help="source data collected to score each policy")
+    pol.add_argument("--threads", type=_THREADS, default=1, help="torch CPU threads")
+    pol.set_defaults(func=_policies)
 
     from odrl_envs.datasets.collection import DEFAULT_FINETUNE_STEPS, DEFAULT_SOURCE_ENVS
 

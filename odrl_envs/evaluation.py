@@ -75,23 +75,30 @@ class EvaluationResult:
         return json_path, csv_path
 
 
-def deterministic_returns(agent, env, episodes: int, seed: int = 0) -> np.ndarray:
-    """Undiscounted returns of `episodes` deterministic episodes of `agent.predict` in one env.
+def rollout_returns(agent, env, episodes: int, seed: int = 0, *, deterministic: bool = True) -> np.ndarray:
+    """Undiscounted returns of `episodes` episodes of `agent.predict` in one env.
 
     `env`: an env id, or a factory returning a gymnasium env. Episodes are seeded seed, seed+1, ...
-    (A light single-env loop for evaluations inside training; `evaluate` is the full one.)
+    `deterministic=False` scores the agent's own sampled actions, which is how its datasets are
+    collected. (A light single-env loop for evaluations inside training; `evaluate` is the full one.)
     """
+    import torch
+
     made = gymnasium.make(env) if isinstance(env, str) else env()
     returns = []
     try:
         for i in range(episodes):
-            obs, _ = made.reset(seed=seed + i)
-            total, done = 0.0, False
-            while not done:
-                action, _ = agent.predict(obs, deterministic=True)
-                obs, reward, terminated, truncated, _ = made.step(action)
-                total += float(reward)
-                done = terminated or truncated
+            # sampled actions draw from torch's global generator: seed it per episode, in a fork so
+            # a caller's training stream is untouched, and every episode is reproducible
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(seed + i)
+                obs, _ = made.reset(seed=seed + i)
+                total, done = 0.0, False
+                while not done:
+                    action, _ = agent.predict(obs, deterministic=deterministic)
+                    obs, reward, terminated, truncated, _ = made.step(action)
+                    total += float(reward)
+                    done = terminated or truncated
             returns.append(total)
     finally:
         made.close()

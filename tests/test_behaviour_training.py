@@ -12,7 +12,14 @@ import numpy as np
 import pytest
 import torch
 
-from odrl_envs.datasets.behaviour import BehaviourConfig, load_behaviour_policy, train_behaviour
+from odrl_envs.datasets.behaviour import (
+    D4RL_MEDIUM_SCORES,
+    BehaviourConfig,
+    config_from_json,
+    load_behaviour_policy,
+    train_behaviour,
+)
+from odrl_envs.evaluation import rollout_returns
 
 CONFIG = dict(robot="Hopper", max_timesteps=600, eval_every=200, eval_episodes=1, learning_starts=100,
               buffer_size=10_000, band_low=0.0, stop_score=35.0)
@@ -77,3 +84,40 @@ def test_a_run_directory_of_another_config_is_refused(tmp_path):
         json.dump({**BehaviourConfig(**CONFIG).__dict__, "seed": 7, "net_arch": [256, 256]}, f)
     with pytest.raises(ValueError, match="another config"):
         train_behaviour(BehaviourConfig(**CONFIG), run_dir)
+
+
+def test_data_matching_config_scores_sampled_actions_in_the_d4rl_band():
+    config = BehaviourConfig.matching_d4rl("Walker2d", seed=3)
+    assert config.eval_actions == "stochastic" and config.seed == 3 and config.eval_episodes == 10
+    assert (config.band_low, config.stop_score, config.band_high) == pytest.approx((54.1, 62.1, 70.1))
+    assert BehaviourConfig.matching_d4rl("Ant").stop_score == D4RL_MEDIUM_SCORES["Ant"] == 80.3
+    with pytest.raises(ValueError, match="eval_actions 'greedy'"):
+        BehaviourConfig(robot="Hopper", eval_actions="greedy")
+
+
+def test_a_config_record_from_before_a_new_field_loads_with_its_default():
+    record = json.loads(json.dumps(BehaviourConfig(robot="Hopper", seed=2).__dict__))
+    del record["eval_actions"]
+    assert config_from_json(record) == BehaviourConfig(robot="Hopper", seed=2)
+    with pytest.raises(ValueError, match="unknown fields \\['colour'\\]"):
+        config_from_json({**record, "colour": "red"})
+
+
+def test_a_sampled_action_training_records_evaluations_its_export_replays(tmp_path):
+    # The recorded score is of sampled actions (what a dataset holds), seeded per episode:
+    # the exported policy replays the recorded returns exactly, and differs from its mean action.
+    config = BehaviourConfig(**{**CONFIG, "max_timesteps": 200, "eval_every": 200, "eval_episodes": 2,
+                                "eval_actions": "stochastic"})
+    torch.set_num_threads(1)
+    record = train_behaviour(config, str(tmp_path / "run"), export_dir=str(tmp_path / "export"))
+    model, info = load_behaviour_policy("Hopper", policy_dir=str(tmp_path / "export"))
+    assert info["config"]["eval_actions"] == "stochastic" and not info["command"].endswith("--select data")
+    sampled = rollout_returns(model, "Hopper-source", 2, seed=10_000, deterministic=False)
+    np.testing.assert_allclose(sampled, record["eval_returns"], rtol=1e-6)
+    torch.manual_seed(0)
+    expected_next = torch.rand(3)
+    torch.manual_seed(0)
+    rollout_returns(model, "Hopper-source", 1, seed=10_000, deterministic=False)
+    assert torch.equal(torch.rand(3), expected_next)  # the caller's generator is untouched
+    mean_action = rollout_returns(model, "Hopper-source", 2, seed=10_000)
+    assert not np.allclose(mean_action, sampled)

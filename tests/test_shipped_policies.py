@@ -11,7 +11,7 @@ import pytest
 
 from odrl_envs.datasets import behaviour as B
 from odrl_envs.envs import ROBOTS
-from odrl_envs.evaluation import deterministic_returns
+from odrl_envs.evaluation import rollout_returns
 from odrl_envs.scores import normalized_score
 
 
@@ -29,7 +29,9 @@ def test_shipped_policy_record_matches_weights_and_log(robot):
     info = _info(robot)
     weights = os.path.join(B.POLICY_DIR, robot, B.WEIGHTS_FILE)
     assert info["sha256"] == B.file_sha256(weights)
-    assert info["command"] == f"python -m odrl_envs.collect behaviour --robot {robot} --seed 0"
+    config = B.config_from_json(info["config"])
+    select = " --select data" if config.eval_actions == "stochastic" else ""
+    assert info["command"] == f"python -m odrl_envs.collect behaviour --robot {robot} --seed 0{select}"
     band = info["config"]["band_low"], info["config"]["band_high"]
     assert band[0] <= info["eval_normalized_score"] <= band[1]
     mean = float(np.mean(info["eval_returns"]))
@@ -45,7 +47,39 @@ def test_shipped_policy_record_matches_weights_and_log(robot):
 def test_shipped_policy_reproduces_its_first_recorded_evaluation(robot):
     # Same seed as the training-time evaluation (10_000 + seed): the loaded weights must act
     # exactly as the evaluated ones did.
+    # Sampled-action evaluations are seeded per episode too, so they replay as well.
     info = _info(robot)
     model, _ = B.load_behaviour_policy(robot)
-    returns = deterministic_returns(model, info["env_id"], episodes=1, seed=10_000 + info["config"]["seed"])
+    config = B.config_from_json(info["config"])
+    returns = rollout_returns(model, info["env_id"], episodes=1, seed=10_000 + config.seed,
+                              deterministic=config.eval_actions == "deterministic")
     assert returns[0] == pytest.approx(info["eval_returns"][0], rel=1e-4)
+
+
+# Walker2d's and Ant's shipped policies predate data selection (their data score 27.9 and 29.9);
+# strict: the mark must go when a policy selected by `--select data` ships.
+_BELOW_D4RL = pytest.mark.xfail(strict=True, reason="policy selected by its mean action; its data are below D4RL's")
+
+
+@pytest.mark.parametrize("robot", [r if r in ("HalfCheetah", "Hopper") else pytest.param(r, marks=_BELOW_D4RL)
+                                   for r in ROBOTS])
+def test_shipped_policy_source_data_score_like_d4rl_medium(robot):
+    # The data themselves (sampled actions, complete episodes), not a deterministic evaluation,
+    # must lie within the tolerance of D4RL's medium-v2 dataset of the robot.
+    from odrl_envs.datasets.collection import collect_source
+
+    data = collect_source(robot, 20_000, seed=0, progress=False)
+    score = data.metadata["normalized_score"]
+    assert abs(score - B.D4RL_MEDIUM_SCORES[robot]) <= B.D4RL_MEDIUM_TOLERANCE, (robot, score)
+
+
+def test_policy_table_row_remeasures_the_recorded_mean_action_score():
+    # HalfCheetah's policy was selected by its mean-action score over these very seeds: the table
+    # command must measure the same episodes again, and format them as the README shows.
+    info = _info("HalfCheetah")
+    row = B.policy_table_row("HalfCheetah", data_transitions=2_000)
+    assert row["selected_by"] == "deterministic" and row["timesteps"] == info["timesteps"]
+    assert row["deterministic_return"] == pytest.approx(float(np.mean(info["eval_returns"])), rel=1e-4)
+    assert row["deterministic_score"] == pytest.approx(info["eval_normalized_score"], rel=1e-4)
+    table = B.format_policy_table([row]).splitlines()
+    assert len(table) == 3 and table[2].startswith(f"| HalfCheetah | {info['timesteps']:,} | deterministic |")

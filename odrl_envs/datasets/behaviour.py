@@ -29,7 +29,7 @@ from tqdm.auto import tqdm
 import odrl_envs  # noqa: F401  (registers the worlds)
 from odrl_envs.atomic import atomic_write, atomic_write_json
 from odrl_envs.envs import ROBOTS
-from odrl_envs.evaluation import deterministic_returns
+from odrl_envs.evaluation import rollout_returns
 from odrl_envs.scores import normalized_score
 
 POLICY_DIR = os.path.join(os.path.dirname(__file__), "policies")
@@ -60,12 +60,48 @@ class BehaviourConfig:
     gamma: float = 0.99
     tau: float = 0.005
     net_arch: tuple[int, ...] = (256, 256)
+    # "deterministic" scores the policy's mean action; "stochastic" scores its sampled actions,
+    # which is what a source dataset holds (see `matching_d4rl`).
+    eval_actions: str = "deterministic"
 
     def __post_init__(self):
         if self.robot not in ROBOTS:
             raise ValueError(f"robot {self.robot!r} is not one of {', '.join(ROBOTS)}")
         if not self.band_low <= self.stop_score <= self.band_high:
             raise ValueError("stop_score must lie in [band_low, band_high]")
+        if self.eval_actions not in EVAL_ACTIONS:
+            raise ValueError(f"eval_actions {self.eval_actions!r} is not one of {', '.join(EVAL_ACTIONS)}")
+
+    @classmethod
+    def matching_d4rl(cls, robot: str, **overrides) -> "BehaviourConfig":
+        """A config whose policy's *data* score like D4RL's medium-v2 dataset of `robot`.
+
+        Evaluations score 10 episodes of sampled actions (the data), the band is the dataset's
+        score +- D4RL_MEDIUM_TOLERANCE, and training stops at the first evaluation at or above the
+        dataset's score (the best in-band evaluation is exported otherwise).
+        """
+        if robot not in D4RL_MEDIUM_SCORES:
+            raise ValueError(f"robot {robot!r} is not one of {', '.join(D4RL_MEDIUM_SCORES)}")
+        ref = D4RL_MEDIUM_SCORES[robot]
+        fields = {"eval_actions": "stochastic", "eval_episodes": 10, "eval_every": 10_000, "stop_score": ref,
+                  "band_low": ref - D4RL_MEDIUM_TOLERANCE, "band_high": ref + D4RL_MEDIUM_TOLERANCE}
+        return cls(robot=robot, **{**fields, **overrides})
+
+
+EVAL_ACTIONS = ("deterministic", "stochastic")
+# D4RL-normalized scores of D4RL's medium-v2 datasets (the data, as commonly reported), and how far
+# a dataset of ours may lie from them to count as the same quality.
+D4RL_MEDIUM_SCORES = {"HalfCheetah": 40.7, "Hopper": 44.3, "Walker2d": 62.1, "Ant": 80.3}
+D4RL_MEDIUM_TOLERANCE = 8.0
+
+
+def config_from_json(stored: dict) -> BehaviourConfig:
+    """A config from its JSON record; fields added since the record was written take their defaults."""
+    known = {f.name for f in dataclasses.fields(BehaviourConfig)}
+    unknown = sorted(set(stored) - known)
+    if unknown:
+        raise ValueError(f"behaviour config record has unknown fields {unknown}; was it written by a newer version?")
+    return BehaviourConfig(**{**stored, "net_arch": tuple(stored["net_arch"])})
 
 
 def source_env_id(robot: str) -> str:
@@ -205,7 +241,8 @@ def _write_log(path: str, rows: list[dict]) -> None:
 
 
 def train_behaviour(config: BehaviourConfig, run_dir: str, export_dir: str | None = None) -> dict:
-    """Train (or resume) SAC in `{robot}-source` until its deterministic score is medium.
+    """Train (or resume) SAC in `{robot}-source` until its evaluation score is medium
+    (`config.eval_actions`: of its mean actions, or of its sampled actions as in its data).
 
     Returns the export record. The exported policy goes to `export_dir`
     (default: the package's `policies/{robot}`).
@@ -217,7 +254,7 @@ def train_behaviour(config: BehaviourConfig, run_dir: str, export_dir: str | Non
     if os.path.exists(config_path):
         with open(config_path, encoding="utf-8") as f:
             stored = json.load(f)
-        if stored != json.loads(json.dumps(config_json)):
+        if config_from_json(stored) != config:
             raise ValueError(
                 f"{run_dir} holds a run with another config ({config_path}); "
                 "pass the same options or another --run-dir"
@@ -249,7 +286,8 @@ def train_behaviour(config: BehaviourConfig, run_dir: str, export_dir: str | Non
     while model.num_timesteps < config.max_timesteps:
         chunk = min(config.eval_every, config.max_timesteps - model.num_timesteps)
         model.learn(chunk, callback=progress.callback, reset_num_timesteps=False, tb_log_name="behaviour_sac")
-        returns = deterministic_returns(model, env_id, config.eval_episodes, seed=10_000 + config.seed)
+        returns = rollout_returns(model, env_id, config.eval_episodes, seed=10_000 + config.seed,
+                                  deterministic=config.eval_actions == "deterministic")
         score = float(normalized_score(env_id, returns.mean()))
         if writer is not None:
             writer.add_scalar("behaviour/eval_normalized_score", score, model.num_timesteps)
@@ -314,7 +352,9 @@ def export_policy(config: BehaviourConfig, run_dir: str, export_dir: str | None 
         "eval_normalized_score": candidate["score"],
         "wall_time_s": log[-1]["wall_time_s"] if log else None,
         "sha256": file_sha256(weights_path),
-        "command": f"python -m odrl_envs.collect behaviour --robot {config.robot} --seed {config.seed}",
+        "command": f"python -m odrl_envs.collect behaviour --robot {config.robot} --seed {config.seed}"
+        + (" --select data" if config == BehaviourConfig.matching_d4rl(config.robot, seed=config.seed,
+                                                                        max_timesteps=config.max_timesteps) else ""),
     }
     atomic_write_json(os.path.join(export_dir, INFO_FILE), record)
     return record
@@ -350,8 +390,39 @@ def load_behaviour_policy(robot: str, env=None, policy_dir: str | None = None):
         )
     with open(os.path.join(policy_dir, INFO_FILE), encoding="utf-8") as f:
         info = json.load(f)
-    config = BehaviourConfig(**{**info["config"], "net_arch": tuple(info["config"]["net_arch"])})
+    config = config_from_json(info["config"])
     env = env if env is not None else gymnasium.make(source_env_id(robot))
     model = _build_sac(config, env)
     load_policy_tensors(model, load_file(weights))
     return model, info
+
+
+def policy_table_row(robot: str, policy_dir: str | None = None, data_transitions: int = 20_000) -> dict:
+    """What a shipped policy is worth, measured now: its mean-action score (5 episodes, the
+    training evaluation's seeds) and the score of the source data it collects (sampled actions,
+    `data_transitions`, complete episodes), beside D4RL's medium-v2 dataset score."""
+    from odrl_envs.datasets.collection import collect_source
+
+    model, info = load_behaviour_policy(robot, policy_dir=policy_dir)
+    config = config_from_json(info["config"])
+    returns = rollout_returns(model, info["env_id"], 5, seed=10_000 + config.seed)
+    data = collect_source(robot, data_transitions, seed=0, policy_dir=policy_dir, progress=False)
+    return {
+        "robot": robot,
+        "timesteps": info["timesteps"],
+        "selected_by": "data" if config.eval_actions == "stochastic" else "deterministic",
+        "deterministic_return": float(returns.mean()),
+        "deterministic_score": float(normalized_score(info["env_id"], returns.mean())),
+        "data_score": float(data.metadata["normalized_score"]),
+        "d4rl_medium_score": D4RL_MEDIUM_SCORES[robot],
+    }
+
+
+def format_policy_table(rows: list[dict]) -> str:
+    """The README's markdown table of behaviour policies."""
+    lines = ["| robot | SAC steps | selected by | deterministic return | normalized | source data, normalized "
+             "| D4RL medium-v2 data |", "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['robot']} | {r['timesteps']:,} | {r['selected_by']} | {r['deterministic_return']:,.0f} "
+                     f"| {r['deterministic_score']:.1f} | {r['data_score']:.1f} | {r['d4rl_medium_score']:.1f} |")
+    return "\n".join(lines)
