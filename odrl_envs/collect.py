@@ -33,7 +33,8 @@ def _behaviour(args) -> int:
         config = BehaviourConfig.matching_d4rl(args.robot, seed=args.seed, max_timesteps=args.max_timesteps)
     else:
         config = BehaviourConfig(robot=args.robot, seed=args.seed, max_timesteps=args.max_timesteps)
-    run_dir = args.run_dir or os.path.join(".behaviour_runs", f"{args.robot}-seed{args.seed}")
+    mode = "-data" if args.select == "data" else ""  # the two selections are different runs
+    run_dir = args.run_dir or os.path.join(".behaviour_runs", f"{args.robot}{mode}-seed{args.seed}")
     record = train_behaviour(config, run_dir, export_dir=args.export_dir)
     print(
         f"{args.robot}: medium policy at {record['timesteps']} steps, {record['config']['eval_actions']} return "
@@ -146,7 +147,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--robot", required=True, choices=["HalfCheetah", "Hopper", "Walker2d", "Ant"])
     b.add_argument("--seed", type=_SEED, default=0)
     b.add_argument("--max-timesteps", type=_COUNT, default=1_000_000)
-    b.add_argument("--run-dir", default=None, help="checkpoints and logs (default .behaviour_runs/ROBOT-seedN)")
+    b.add_argument("--run-dir", default=None, help="checkpoints and logs (default .behaviour_runs/ROBOT-seedN, ROBOT-data-seedN with --select data)")
     b.add_argument("--export-dir", default=None, help="where the finished policy goes (default: inside the package)")
     b.add_argument("--threads", type=_THREADS, default=1, help="torch CPU threads")
     b.add_argument("--select", choices=["deterministic", "data"], default="deterministic",

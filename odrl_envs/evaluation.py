@@ -88,10 +88,10 @@ def rollout_returns(agent, env, episodes: int, seed: int = 0, *, deterministic: 
     returns = []
     try:
         for i in range(episodes):
-            # sampled actions draw from torch's global generator: seed it per episode, in a fork so
-            # a caller's training stream is untouched, and every episode is reproducible
+            # sampled actions draw from torch's global CPU generator: seed it (only it: manual_seed
+            # would reseed CUDA too) per episode, in a fork so a caller's stream is untouched
             with torch.random.fork_rng(devices=[]):
-                torch.manual_seed(seed + i)
+                torch.random.default_generator.manual_seed(seed + i)
                 obs, _ = made.reset(seed=seed + i)
                 total, done = 0.0, False
                 while not done:

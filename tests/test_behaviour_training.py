@@ -15,6 +15,7 @@ import torch
 from odrl_envs.datasets.behaviour import (
     D4RL_MEDIUM_SCORES,
     BehaviourConfig,
+    behaviour_command,
     config_from_json,
     load_behaviour_policy,
     train_behaviour,
@@ -91,6 +92,8 @@ def test_data_matching_config_scores_sampled_actions_in_the_d4rl_band():
     assert config.eval_actions == "stochastic" and config.seed == 3 and config.eval_episodes == 10
     assert (config.band_low, config.stop_score, config.band_high) == pytest.approx((54.1, 62.1, 70.1))
     assert BehaviourConfig.matching_d4rl("Ant").stop_score == D4RL_MEDIUM_SCORES["Ant"] == 80.3
+    assert BehaviourConfig.matching_d4rl("Ant", net_arch=[64, 64]) == BehaviourConfig.matching_d4rl(
+        "Ant", net_arch=(64, 64))
     with pytest.raises(ValueError, match="eval_actions 'greedy'"):
         BehaviourConfig(robot="Hopper", eval_actions="greedy")
 
@@ -107,11 +110,11 @@ def test_a_sampled_action_training_records_evaluations_its_export_replays(tmp_pa
     # The recorded score is of sampled actions (what a dataset holds), seeded per episode:
     # the exported policy replays the recorded returns exactly, and differs from its mean action.
     config = BehaviourConfig(**{**CONFIG, "max_timesteps": 200, "eval_every": 200, "eval_episodes": 2,
-                                "eval_actions": "stochastic"})
+                                "band_low": -100.0, "eval_actions": "stochastic"})
     torch.set_num_threads(1)
     record = train_behaviour(config, str(tmp_path / "run"), export_dir=str(tmp_path / "export"))
     model, info = load_behaviour_policy("Hopper", policy_dir=str(tmp_path / "export"))
-    assert info["config"]["eval_actions"] == "stochastic" and not info["command"].endswith("--select data")
+    assert info["config"]["eval_actions"] == "stochastic" and info["command"].endswith("# not a CLI config: see config")
     sampled = rollout_returns(model, "Hopper-source", 2, seed=10_000, deterministic=False)
     np.testing.assert_allclose(sampled, record["eval_returns"], rtol=1e-6)
     torch.manual_seed(0)
@@ -121,3 +124,11 @@ def test_a_sampled_action_training_records_evaluations_its_export_replays(tmp_pa
     assert torch.equal(torch.rand(3), expected_next)  # the caller's generator is untouched
     mean_action = rollout_returns(model, "Hopper-source", 2, seed=10_000)
     assert not np.allclose(mean_action, sampled)
+
+
+def test_the_recorded_command_names_the_cli_selection_that_trains_the_config():
+    base = "python -m odrl_envs.collect behaviour --robot Walker2d --seed 1"
+    assert behaviour_command(BehaviourConfig(robot="Walker2d", seed=1)) == base
+    assert behaviour_command(BehaviourConfig.matching_d4rl("Walker2d", seed=1)) == base + " --select data"
+    assert behaviour_command(BehaviourConfig.matching_d4rl("Walker2d", seed=1, max_timesteps=500_000)) == (
+        base + " --max-timesteps 500000 --select data")

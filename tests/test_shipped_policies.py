@@ -29,9 +29,8 @@ def test_shipped_policy_record_matches_weights_and_log(robot):
     info = _info(robot)
     weights = os.path.join(B.POLICY_DIR, robot, B.WEIGHTS_FILE)
     assert info["sha256"] == B.file_sha256(weights)
-    config = B.config_from_json(info["config"])
-    select = " --select data" if config.eval_actions == "stochastic" else ""
-    assert info["command"] == f"python -m odrl_envs.collect behaviour --robot {robot} --seed 0{select}"
+    assert info["command"] == B.behaviour_command(B.config_from_json(info["config"]))
+    assert info["command"].startswith(f"python -m odrl_envs.collect behaviour --robot {robot} --seed 0")
     band = info["config"]["band_low"], info["config"]["band_high"]
     assert band[0] <= info["eval_normalized_score"] <= band[1]
     mean = float(np.mean(info["eval_returns"]))
@@ -56,13 +55,18 @@ def test_shipped_policy_reproduces_its_first_recorded_evaluation(robot):
     assert returns[0] == pytest.approx(info["eval_returns"][0], rel=1e-4)
 
 
-# Walker2d's and Ant's shipped policies predate data selection (their data score 27.9 and 29.9);
-# strict: the mark must go when a policy selected by `--select data` ships.
+# Walker2d's and Ant's first policies were selected by their mean action, and their data score
+# 27.9 and 29.9: expected to fail (strictly) while one of those ships; a policy selected by
+# `--select data` is held to the check.
 _BELOW_D4RL = pytest.mark.xfail(strict=True, reason="policy selected by its mean action; its data are below D4RL's")
 
 
-@pytest.mark.parametrize("robot", [r if r in ("HalfCheetah", "Hopper") else pytest.param(r, marks=_BELOW_D4RL)
-                                   for r in ROBOTS])
+def _data_check_param(robot: str):
+    mean_action_selected = B.config_from_json(_info(robot)["config"]).eval_actions == "deterministic"
+    return pytest.param(robot, marks=_BELOW_D4RL) if robot in ("Walker2d", "Ant") and mean_action_selected else robot
+
+
+@pytest.mark.parametrize("robot", [_data_check_param(r) for r in ROBOTS])
 def test_shipped_policy_source_data_score_like_d4rl_medium(robot):
     # The data themselves (sampled actions, complete episodes), not a deterministic evaluation,
     # must lie within the tolerance of D4RL's medium-v2 dataset of the robot.

@@ -65,6 +65,7 @@ class BehaviourConfig:
     eval_actions: str = "deterministic"
 
     def __post_init__(self):
+        object.__setattr__(self, "net_arch", tuple(self.net_arch))  # a list and its JSON record compare equal
         if self.robot not in ROBOTS:
             raise ValueError(f"robot {self.robot!r} is not one of {', '.join(ROBOTS)}")
         if not self.band_low <= self.stop_score <= self.band_high:
@@ -77,8 +78,9 @@ class BehaviourConfig:
         """A config whose policy's *data* score like D4RL's medium-v2 dataset of `robot`.
 
         Evaluations score 10 episodes of sampled actions (the data), the band is the dataset's
-        score +- D4RL_MEDIUM_TOLERANCE, and training stops at the first evaluation at or above the
-        dataset's score (the best in-band evaluation is exported otherwise).
+        score +- D4RL_MEDIUM_TOLERANCE, and training stops at the first evaluation in
+        [dataset's score, band top], or at one above the band once an in-band evaluation exists;
+        the best in-band evaluation is the one exported.
         """
         if robot not in D4RL_MEDIUM_SCORES:
             raise ValueError(f"robot {robot!r} is not one of {', '.join(D4RL_MEDIUM_SCORES)}")
@@ -352,12 +354,22 @@ def export_policy(config: BehaviourConfig, run_dir: str, export_dir: str | None 
         "eval_normalized_score": candidate["score"],
         "wall_time_s": log[-1]["wall_time_s"] if log else None,
         "sha256": file_sha256(weights_path),
-        "command": f"python -m odrl_envs.collect behaviour --robot {config.robot} --seed {config.seed}"
-        + (" --select data" if config == BehaviourConfig.matching_d4rl(config.robot, seed=config.seed,
-                                                                        max_timesteps=config.max_timesteps) else ""),
+        "command": behaviour_command(config),
     }
     atomic_write_json(os.path.join(export_dir, INFO_FILE), record)
     return record
+
+
+def behaviour_command(config: BehaviourConfig) -> str:
+    """The `collect behaviour` command line that trains `config` (the CLI's two selections)."""
+    cmd = f"python -m odrl_envs.collect behaviour --robot {config.robot} --seed {config.seed}"
+    if config.max_timesteps != BehaviourConfig.max_timesteps:
+        cmd += f" --max-timesteps {config.max_timesteps}"
+    if config == BehaviourConfig.matching_d4rl(config.robot, seed=config.seed, max_timesteps=config.max_timesteps):
+        return cmd + " --select data"
+    if config == BehaviourConfig(robot=config.robot, seed=config.seed, max_timesteps=config.max_timesteps):
+        return cmd
+    return cmd + "  # not a CLI config: see config"
 
 
 def file_sha256(path: str) -> str:
