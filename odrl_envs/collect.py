@@ -26,16 +26,19 @@ _THREADS = cli_int(1, 512)
 def _behaviour(args) -> int:
     import torch
 
-    from odrl_envs.datasets.behaviour import BehaviourConfig, train_behaviour
+    from odrl_envs.datasets.behaviour import BehaviourConfig, train_behaviour, warm_start_config
 
     torch.set_num_threads(args.threads)
     if args.select == "data":
         config = BehaviourConfig.matching_d4rl(args.robot, seed=args.seed, max_timesteps=args.max_timesteps)
     else:
         config = BehaviourConfig(robot=args.robot, seed=args.seed, max_timesteps=args.max_timesteps)
+    if args.init_from:
+        config = warm_start_config(config, args.init_from)
     mode = "-data" if args.select == "data" else ""  # the two selections are different runs
+    mode += "-warm" if args.init_from else ""
     run_dir = args.run_dir or os.path.join(".behaviour_runs", f"{args.robot}{mode}-seed{args.seed}")
-    record = train_behaviour(config, run_dir, export_dir=args.export_dir)
+    record = train_behaviour(config, run_dir, export_dir=args.export_dir, init_dir=args.init_from)
     print(
         f"{args.robot}: medium policy at {record['timesteps']} steps, {record['config']['eval_actions']} return "
         f"{sum(record['eval_returns']) / len(record['eval_returns']):.1f}, normalized score "
@@ -153,6 +156,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--select", choices=["deterministic", "data"], default="deterministic",
                    help="deterministic: stop when the mean-action score is medium [35, 65]; data: when the "
                         "sampled-action score (what the data hold) reaches D4RL's medium-v2 dataset score +- 8")
+    b.add_argument("--init-from", default=None, metavar="POLICY_DIR",
+                   help="start from this policy directory's weights (e.g. the shipped one, copied first: the export "
+                        "replaces it) instead of from scratch; its replay buffer starts with its own actions")
     b.set_defaults(func=_behaviour)
 
     pol = sub.add_parser("policies", help="measure the shipped behaviour policies (the README's table)")

@@ -16,7 +16,9 @@ from odrl_envs.datasets.behaviour import (
     D4RL_MEDIUM_SCORES,
     BehaviourConfig,
     behaviour_command,
+    POLICY_DIR,
     config_from_json,
+    warm_start_config,
     load_behaviour_policy,
     train_behaviour,
 )
@@ -132,3 +134,25 @@ def test_the_recorded_command_names_the_cli_selection_that_trains_the_config():
     assert behaviour_command(BehaviourConfig.matching_d4rl("Walker2d", seed=1)) == base + " --select data"
     assert behaviour_command(BehaviourConfig.matching_d4rl("Walker2d", seed=1, max_timesteps=500_000)) == (
         base + " --max-timesteps 500000 --select data")
+
+
+def test_a_warm_start_begins_from_the_given_weights_and_refuses_other_ones(tmp_path):
+    # learning rate 0: the actor cannot move, so the run's first evaluation must be the shipped
+    # Hopper policy's own recorded mean-action episode (same seed), and the export its weights.
+    shipped = os.path.join(POLICY_DIR, "Hopper")
+    with open(os.path.join(shipped, "info.json")) as f:
+        shipped_info = json.load(f)
+    config = warm_start_config(BehaviourConfig(**{**CONFIG, "max_timesteps": 200, "eval_every": 200,
+                                                   "learning_rate": 0.0, "band_high": 100.0}), shipped)
+    assert config.init_timesteps == shipped_info["timesteps"] and len(config.init_sha256) == 64
+    assert "--init-from POLICY_DIR" in behaviour_command(config)
+    with pytest.raises(ValueError, match="pass their policy directory"):
+        train_behaviour(config, str(tmp_path / "no_init"))
+    with pytest.raises(ValueError, match="not the policy this run starts from"):
+        train_behaviour(config, str(tmp_path / "wrong_init"), init_dir=os.path.join(POLICY_DIR, "Walker2d"))
+    with pytest.raises(ValueError, match="a policy of 'Walker2d', not 'Hopper'"):
+        warm_start_config(config, os.path.join(POLICY_DIR, "Walker2d"))
+    torch.set_num_threads(1)
+    record = train_behaviour(config, str(tmp_path / "run"), export_dir=str(tmp_path / "export"), init_dir=shipped)
+    assert record["eval_returns"][0] == pytest.approx(shipped_info["eval_returns"][0], rel=1e-4)
+    assert record["total_timesteps"] == shipped_info["timesteps"] + record["timesteps"]

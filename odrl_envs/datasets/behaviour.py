@@ -63,6 +63,10 @@ class BehaviourConfig:
     # "deterministic" scores the policy's mean action; "stochastic" scores its sampled actions,
     # which is what a source dataset holds (see `matching_d4rl`).
     eval_actions: str = "deterministic"
+    # A warm start: the sha256 of the policy weights training starts from (see `train_behaviour`'s
+    # init_dir) and how many SAC steps made them; None trains from scratch.
+    init_sha256: str | None = None
+    init_timesteps: int = 0
 
     def __post_init__(self):
         object.__setattr__(self, "net_arch", tuple(self.net_arch))  # a list and its JSON record compare equal
@@ -242,7 +246,34 @@ def _write_log(path: str, rows: list[dict]) -> None:
 # training and export
 
 
-def train_behaviour(config: BehaviourConfig, run_dir: str, export_dir: str | None = None) -> dict:
+def warm_start_config(config: BehaviourConfig, init_dir: str) -> BehaviourConfig:
+    """`config` starting from the policy in `init_dir` (a policy directory: weights and info.json)."""
+    with open(os.path.join(init_dir, INFO_FILE), encoding="utf-8") as f:
+        info = json.load(f)
+    if info.get("robot") != config.robot:
+        raise ValueError(f"{init_dir} holds a policy of {info.get('robot')!r}, not {config.robot!r}")
+    steps = int(info.get("total_timesteps", info["timesteps"]))
+    return dataclasses.replace(config, init_sha256=file_sha256(os.path.join(init_dir, WEIGHTS_FILE)), init_timesteps=steps)
+
+
+def _warm_start(config: BehaviourConfig, model, env_id: str, init_dir: str | None) -> None:
+    """Load the warm-start weights (checked against the config's sha256) and fill the replay
+    buffer with `learning_starts` steps of that policy's own sampled actions instead of SB3's
+    uniform-random warm-up, which would throw away what the policy knows."""
+    from odrl_envs.datasets.collection import prefill_replay
+
+    if init_dir is None:
+        raise ValueError(f"config starts from weights {config.init_sha256[:12]}...; pass their policy directory (--init-from)")
+    weights = os.path.join(init_dir, WEIGHTS_FILE)
+    if file_sha256(weights) != config.init_sha256:
+        raise ValueError(f"{weights} is not the policy this run starts from (sha256 {config.init_sha256[:12]}...)")
+    load_policy_tensors(model, load_file(weights))
+    prefill_replay(model, env_id, config.learning_starts, seed=config.seed)
+    model.learning_starts = 0
+
+
+def train_behaviour(config: BehaviourConfig, run_dir: str, export_dir: str | None = None,
+                    init_dir: str | None = None) -> dict:
     """Train (or resume) SAC in `{robot}-source` until its evaluation score is medium
     (`config.eval_actions`: of its mean actions, or of its sampled actions as in its data).
 
@@ -267,7 +298,11 @@ def train_behaviour(config: BehaviourConfig, run_dir: str, export_dir: str | Non
     env_id = source_env_id(config.robot)
     env = gymnasium.make(env_id)
     model = _build_sac(config, env)
-    state = _load_checkpoint(run_dir, model) or {"wall_time_s": 0.0, "candidate": None, "done": False}
+    state = _load_checkpoint(run_dir, model)
+    if state is None:
+        state = {"wall_time_s": 0.0, "candidate": None, "done": False}
+        if config.init_sha256 is not None:
+            _warm_start(config, model, env_id, init_dir)
     log = _read_log(run_dir)
     if state["done"]:
         return export_policy(config, run_dir, export_dir)
@@ -350,6 +385,7 @@ def export_policy(config: BehaviourConfig, run_dir: str, export_dir: str | None 
         "stable_baselines3_version": stable_baselines3.__version__,
         "config": dataclasses.asdict(config),
         "timesteps": candidate["timesteps"],
+        "total_timesteps": config.init_timesteps + candidate["timesteps"],
         "eval_returns": candidate["returns"],
         "eval_normalized_score": candidate["score"],
         "wall_time_s": log[-1]["wall_time_s"] if log else None,
@@ -365,6 +401,9 @@ def behaviour_command(config: BehaviourConfig) -> str:
     cmd = f"python -m odrl_envs.collect behaviour --robot {config.robot} --seed {config.seed}"
     if config.max_timesteps != BehaviourConfig.max_timesteps:
         cmd += f" --max-timesteps {config.max_timesteps}"
+    if config.init_sha256 is not None:
+        cmd += f" --init-from POLICY_DIR  # the policy with sha256 {config.init_sha256} ({config.init_timesteps} steps)"
+        config = dataclasses.replace(config, init_sha256=None, init_timesteps=0)
     if config == BehaviourConfig.matching_d4rl(config.robot, seed=config.seed, max_timesteps=config.max_timesteps):
         return cmd + " --select data"
     if config == BehaviourConfig(robot=config.robot, seed=config.seed, max_timesteps=config.max_timesteps):
@@ -421,7 +460,7 @@ def policy_table_row(robot: str, policy_dir: str | None = None, data_transitions
     data = collect_source(robot, data_transitions, seed=0, policy_dir=policy_dir, progress=False)
     return {
         "robot": robot,
-        "timesteps": info["timesteps"],
+        "timesteps": info.get("total_timesteps", info["timesteps"]),
         "selected_by": "data" if config.eval_actions == "stochastic" else "deterministic",
         "deterministic_return": float(returns.mean()),
         "deterministic_score": float(normalized_score(info["env_id"], returns.mean())),

@@ -499,6 +499,20 @@ def _tensors_sha256(model) -> str:
     return h.hexdigest()
 
 
+def prefill_replay(model, env_id: str, n: int, seed: int = 0) -> None:
+    """Add `n` transitions of the SB3 SAC `model`'s own sampled actions in `env_id` to its replay buffer."""
+    warm, _ = rollout(BatchedActor(model, seed=seed + 1), env_id, n, n_envs=1, seed=seed + 1_000, progress=False)
+    for i in range(len(warm["rewards"])):
+        model.replay_buffer.add(
+            warm["observations"][i : i + 1],
+            warm["next_observations"][i : i + 1],
+            warm["actions"][i : i + 1],
+            warm["rewards"][i : i + 1],
+            warm["terminals"][i : i + 1],
+            [{}],
+        )
+
+
 def finetune(model, env_id: str, steps: int, seed: int = 0, warmup: int = DEFAULT_FINETUNE_WARMUP, progress: bool = True):
     """Fine-tune an SB3 SAC ``model`` (already bound to ``env_id``) for ``steps`` env steps there.
 
@@ -511,16 +525,7 @@ def finetune(model, env_id: str, steps: int, seed: int = 0, warmup: int = DEFAUL
     if steps <= 0:
         return model
     model.set_random_seed(seed)
-    warm, _ = rollout(BatchedActor(model, seed=seed + 1), env_id, warmup, n_envs=1, seed=seed + 1_000, progress=False)
-    for i in range(len(warm["rewards"])):
-        model.replay_buffer.add(
-            warm["observations"][i : i + 1],
-            warm["next_observations"][i : i + 1],
-            warm["actions"][i : i + 1],
-            warm["rewards"][i : i + 1],
-            warm["terminals"][i : i + 1],
-            [{}],
-        )
+    prefill_replay(model, env_id, warmup, seed)
     model.learning_starts = 0
     bar = tqdm(total=steps, desc=f"fine-tune SAC in {env_id}", unit="step", disable=not progress)
 
