@@ -11,6 +11,7 @@ import sys
 
 import h5py
 import numpy as np
+import pytest
 
 import train
 from odrl_envs.datasets import odrl_filename
@@ -96,3 +97,19 @@ def test_target_qualities_random_medium_expert_on_small_budgets(tmp_path, monkey
     assert train.main(["--task", "Hopper-gravity-0.5", "--method", "iql", "--preset", "smoke", "--target-quality",
                        "random", "--print-config"]) == 0
     assert json.loads(capsys.readouterr().out)["data"]["target_quality"] == "random"
+
+
+@pytest.mark.parametrize("task", ["HalfCheetah-gravity-0.5", "Walker2d-friction-2.0", "Ant-morph-halflegs-easy"])
+def test_every_robot_collects_all_three_target_qualities(task, tmp_path, monkeypatch):
+    # The three qualities on one task of each other robot (Hopper: the test above), recorded in the
+    # metadata with how they were made; uniform actions score below the medium policy.
+    from odrl_envs import datasets
+
+    monkeypatch.setenv("ODRL_DATA_DIR", str(tmp_path))
+    scores = {}
+    for quality, ft in (("random", None), ("medium", 0), ("expert", 300)):
+        ds = datasets.load(task, kind="target", n_transitions=300, finetune_steps=ft, quality=quality, progress=False)
+        assert ds.metadata["quality"] == quality and ds.metadata["task"] == task
+        assert len(ds["rewards"]) == 300
+        scores[quality] = ds.metadata["normalized_score"]
+    assert scores["random"] < scores["medium"], scores
