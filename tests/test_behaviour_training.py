@@ -145,7 +145,13 @@ def test_a_warm_start_begins_from_the_given_weights_and_refuses_other_ones(tmp_p
     config = warm_start_config(BehaviourConfig(**{**CONFIG, "max_timesteps": 200, "eval_every": 200,
                                                    "learning_rate": 0.0, "band_high": 100.0}), shipped)
     assert config.init_timesteps == shipped_info["timesteps"] and len(config.init_sha256) == 64
-    assert "--init-from POLICY_DIR" in behaviour_command(config)
+    assert behaviour_command(config) == (
+        "python -m odrl_envs.collect behaviour --robot Hopper --seed 0 --max-timesteps 200 --init-from POLICY_DIR"
+        "  # not a CLI config: see config")
+    warm_cli = warm_start_config(BehaviourConfig.matching_d4rl("Hopper"), shipped)
+    assert behaviour_command(warm_cli) == (
+        "python -m odrl_envs.collect behaviour --robot Hopper --seed 0 --init-from POLICY_DIR --select data  # POLICY_DIR: "
+        f"the policy with sha256 {warm_cli.init_sha256} ({shipped_info['timesteps']} steps)")
     with pytest.raises(ValueError, match="pass their policy directory"):
         train_behaviour(config, str(tmp_path / "no_init"))
     with pytest.raises(ValueError, match="not the policy this run starts from"):

@@ -401,13 +401,15 @@ def behaviour_command(config: BehaviourConfig) -> str:
     cmd = f"python -m odrl_envs.collect behaviour --robot {config.robot} --seed {config.seed}"
     if config.max_timesteps != BehaviourConfig.max_timesteps:
         cmd += f" --max-timesteps {config.max_timesteps}"
+    note = ""
     if config.init_sha256 is not None:
-        cmd += f" --init-from POLICY_DIR  # the policy with sha256 {config.init_sha256} ({config.init_timesteps} steps)"
+        cmd += " --init-from POLICY_DIR"
+        note = f"  # POLICY_DIR: the policy with sha256 {config.init_sha256} ({config.init_timesteps} steps)"
         config = dataclasses.replace(config, init_sha256=None, init_timesteps=0)
     if config == BehaviourConfig.matching_d4rl(config.robot, seed=config.seed, max_timesteps=config.max_timesteps):
-        return cmd + " --select data"
+        return cmd + " --select data" + note
     if config == BehaviourConfig(robot=config.robot, seed=config.seed, max_timesteps=config.max_timesteps):
-        return cmd
+        return cmd + note
     return cmd + "  # not a CLI config: see config"
 
 
