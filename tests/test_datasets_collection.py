@@ -257,3 +257,21 @@ def test_killing_the_parent_ends_its_collection_workers(tmp_path):
     finally:
         if parent.poll() is None:
             parent.kill()
+
+
+def test_store_refuses_a_file_collected_by_another_behaviour_policy(policy_dir, tmp_path, monkeypatch):
+    # A new shipped policy must not be silently paired with data its predecessor collected.
+    import shutil
+
+    from safetensors.torch import load_file, save_file
+
+    monkeypatch.setenv("ODRL_DATA_DIR", str(tmp_path / "store"))
+    mine = str(tmp_path / "policy")
+    shutil.copytree(policy_dir, mine)
+    ds = load("HalfCheetah", "source", n_transitions=1_000, policy_dir=mine, progress=False)
+    assert load("HalfCheetah", "source", n_transitions=1_000, policy_dir=policy_dir)["actions"].shape == ds["actions"].shape
+    tensors = load_file(os.path.join(mine, B.WEIGHTS_FILE))
+    tensors["log_ent_coef"] = tensors["log_ent_coef"] + 1.0
+    save_file(tensors, os.path.join(mine, B.WEIGHTS_FILE))
+    with pytest.raises(DatasetError, match="collected by behaviour policy .* but the policy in use is .* delete the file"):
+        load("HalfCheetah", "source", n_transitions=1_000, policy_dir=mine)

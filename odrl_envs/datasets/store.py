@@ -153,6 +153,7 @@ def load(
                     f"{file}: metadata {key}={ds.metadata.get(key)!r}; expected {want!r} for this request. The file was "
                     f"not made with these settings; delete it to rebuild"
                 )
+        _check_behaviour_policy(ds, file, name, policy_dir)
         return ds
 
     command = _command(name, kind, n, seed, ft) + ("" if quality == "medium" else f" --quality {quality}")
@@ -174,6 +175,26 @@ def load(
             return _build(name, kind, n, seed, ft, file, policy_dir, progress, quality)
         finally:
             fcntl.flock(lock, fcntl.LOCK_UN)
+
+
+def _check_behaviour_policy(ds: Dataset, file: str, task: str, policy_dir: str | None) -> None:
+    """A stored file collected by a behaviour policy must come from the policy in use now: the
+    shipped policies change between versions, and the file's name does not say which made it."""
+    made_by = ds.metadata.get("behaviour_sha256")
+    if made_by is None:  # uniform-random data, or a file from before policies were recorded
+        return
+    from odrl_envs.datasets.behaviour import POLICY_DIR, WEIGHTS_FILE, file_sha256
+    from odrl_envs.datasets.collection import robot_of
+
+    weights = os.path.join(policy_dir or os.path.join(POLICY_DIR, robot_of(task)), WEIGHTS_FILE)
+    if not os.path.exists(weights):
+        return
+    current = file_sha256(weights)
+    if made_by != current:
+        raise DatasetError(
+            f"{file}: collected by behaviour policy {made_by[:12]}..., but the policy in use is {current[:12]}... "
+            f"({weights}); delete the file to rebuild it with the current policy, or pass that policy's directory"
+        )
 
 
 def _build(name: str, kind: str, n: int, seed: int, ft: int | None, file: str, policy_dir: str | None,
