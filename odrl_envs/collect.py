@@ -29,8 +29,11 @@ def _behaviour(args) -> int:
     from odrl_envs.datasets.behaviour import BehaviourConfig, train_behaviour, warm_start_config
 
     torch.set_num_threads(args.threads)
+    if args.eval_episodes is not None and args.select != "data":
+        raise ValueError("--eval-episodes sets the evaluations of --select data; add --select data or drop it")
     if args.select == "data":
-        config = BehaviourConfig.matching_d4rl(args.robot, seed=args.seed, max_timesteps=args.max_timesteps)
+        episodes = {} if args.eval_episodes is None else {"eval_episodes": args.eval_episodes}
+        config = BehaviourConfig.matching_d4rl(args.robot, seed=args.seed, max_timesteps=args.max_timesteps, **episodes)
     else:
         config = BehaviourConfig(robot=args.robot, seed=args.seed, max_timesteps=args.max_timesteps)
     if args.init_from:
@@ -156,6 +159,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--select", choices=["deterministic", "data"], default="deterministic",
                    help="deterministic: stop when the mean-action score is medium [35, 65]; data: when the "
                         "sampled-action score (what the data hold) reaches D4RL's medium-v2 dataset score +- 8")
+    b.add_argument("--eval-episodes", type=cli_int(1, 1000), default=None,
+                   help="episodes per evaluation with --select data (default 30)")
     b.add_argument("--init-from", default=None, metavar="POLICY_DIR",
                    help="start from this policy directory's weights (e.g. the shipped one, copied first: the export "
                         "replaces it) instead of from scratch; its replay buffer starts with its own actions")
@@ -163,7 +168,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     pol = sub.add_parser("policies", help="measure the shipped behaviour policies (the README's table)")
     pol.add_argument("--robots", nargs="+", default=None, choices=["HalfCheetah", "Hopper", "Walker2d", "Ant"])
-    pol.add_argument("--transitions", type=_COUNT, default=20_000, help="source data collected to score each policy")
+    pol.add_argument("--transitions", type=_COUNT, default=50_000, help="source data collected (4 envs) to score each policy")
     pol.add_argument("--threads", type=_THREADS, default=1, help="torch CPU threads")
     pol.set_defaults(func=_policies)
 

@@ -91,7 +91,7 @@ def test_a_run_directory_of_another_config_is_refused(tmp_path):
 
 def test_data_matching_config_scores_sampled_actions_in_the_d4rl_band():
     config = BehaviourConfig.matching_d4rl("Walker2d", seed=3)
-    assert config.eval_actions == "stochastic" and config.seed == 3 and config.eval_episodes == 10
+    assert config.eval_actions == "stochastic" and config.seed == 3 and config.eval_episodes == 30
     assert (config.band_low, config.stop_score, config.band_high) == pytest.approx((54.1, 62.1, 70.1))
     assert BehaviourConfig.matching_d4rl("Ant").stop_score == D4RL_MEDIUM_SCORES["Ant"] == 80.3
     assert BehaviourConfig.matching_d4rl("Ant", net_arch=[64, 64]) == BehaviourConfig.matching_d4rl(
@@ -134,6 +134,12 @@ def test_the_recorded_command_names_the_cli_selection_that_trains_the_config():
     assert behaviour_command(BehaviourConfig.matching_d4rl("Walker2d", seed=1)) == base + " --select data"
     assert behaviour_command(BehaviourConfig.matching_d4rl("Walker2d", seed=1, max_timesteps=500_000)) == (
         base + " --max-timesteps 500000 --select data")
+    assert behaviour_command(BehaviourConfig.matching_d4rl("Walker2d", seed=1, eval_episodes=10)) == (
+        base + " --eval-episodes 10 --select data")
+    from odrl_envs import collect
+
+    with pytest.raises(ValueError, match="--eval-episodes sets the evaluations of --select data"):
+        collect._behaviour(collect.build_parser().parse_args(["behaviour", "--robot", "Hopper", "--eval-episodes", "3"]))
 
 
 def test_a_warm_start_begins_from_the_given_weights_and_refuses_other_ones(tmp_path):
@@ -160,5 +166,7 @@ def test_a_warm_start_begins_from_the_given_weights_and_refuses_other_ones(tmp_p
         warm_start_config(config, os.path.join(POLICY_DIR, "Walker2d"))
     torch.set_num_threads(1)
     record = train_behaviour(config, str(tmp_path / "run"), export_dir=str(tmp_path / "export"), init_dir=shipped)
+    # the warm start's own weights are evaluated first; in the band, they stop the run at once
+    assert record["timesteps"] == 0 and record["total_timesteps"] == shipped_info["timesteps"]
     assert record["eval_returns"][0] == pytest.approx(shipped_info["eval_returns"][0], rel=1e-4)
-    assert record["total_timesteps"] == shipped_info["timesteps"] + record["timesteps"]
+    assert record["warm_start"] == shipped_info  # the chain of policies travels with the export

@@ -36,6 +36,7 @@ POLICY_DIR = os.path.join(os.path.dirname(__file__), "policies")
 WEIGHTS_FILE = "policy.safetensors"
 INFO_FILE = "info.json"
 LOG_FILE = "train_log.csv"
+INIT_INFO_FILE = "init_info.json"
 LOG_FIELDS = ("timesteps", "eval_return_mean", "eval_return_std", "eval_normalized_score", "wall_time_s")
 
 
@@ -81,7 +82,7 @@ class BehaviourConfig:
     def matching_d4rl(cls, robot: str, **overrides) -> "BehaviourConfig":
         """A config whose policy's *data* score like D4RL's medium-v2 dataset of `robot`.
 
-        Evaluations score 10 episodes of sampled actions (the data), the band is the dataset's
+        Evaluations score DATA_EVAL_EPISODES episodes of sampled actions (the data), the band is the dataset's
         score +- D4RL_MEDIUM_TOLERANCE, and training stops at the first evaluation in
         [dataset's score, band top], or at one above the band once an in-band evaluation exists;
         the best in-band evaluation is the one exported.
@@ -89,7 +90,7 @@ class BehaviourConfig:
         if robot not in D4RL_MEDIUM_SCORES:
             raise ValueError(f"robot {robot!r} is not one of {', '.join(D4RL_MEDIUM_SCORES)}")
         ref = D4RL_MEDIUM_SCORES[robot]
-        fields = {"eval_actions": "stochastic", "eval_episodes": 10, "eval_every": 10_000, "stop_score": ref,
+        fields = {"eval_actions": "stochastic", "eval_episodes": DATA_EVAL_EPISODES, "eval_every": 10_000, "stop_score": ref,
                   "band_low": ref - D4RL_MEDIUM_TOLERANCE, "band_high": ref + D4RL_MEDIUM_TOLERANCE}
         return cls(robot=robot, **{**fields, **overrides})
 
@@ -99,6 +100,9 @@ EVAL_ACTIONS = ("deterministic", "stochastic")
 # a dataset of ours may lie from them to count as the same quality.
 D4RL_MEDIUM_SCORES = {"HalfCheetah": 40.7, "Hopper": 44.3, "Walker2d": 62.1, "Ant": 80.3}
 D4RL_MEDIUM_TOLERANCE = 8.0
+# Episodes per sampled-action evaluation: Walker2d's returns spread so widely (falls) that a
+# 10-episode mean picked a policy scoring 61 whose data score 41 (200,000 transitions).
+DATA_EVAL_EPISODES = 30
 
 
 def config_from_json(stored: dict) -> BehaviourConfig:
@@ -256,7 +260,7 @@ def warm_start_config(config: BehaviourConfig, init_dir: str) -> BehaviourConfig
     return dataclasses.replace(config, init_sha256=file_sha256(os.path.join(init_dir, WEIGHTS_FILE)), init_timesteps=steps)
 
 
-def _warm_start(config: BehaviourConfig, model, env_id: str, init_dir: str | None) -> None:
+def _warm_start(config: BehaviourConfig, model, env_id: str, init_dir: str | None, run_dir: str) -> None:
     """Load the warm-start weights (checked against the config's sha256) and fill the replay
     buffer with `learning_starts` steps of that policy's own sampled actions instead of SB3's
     uniform-random warm-up, which would throw away what the policy knows."""
@@ -270,6 +274,8 @@ def _warm_start(config: BehaviourConfig, model, env_id: str, init_dir: str | Non
     load_policy_tensors(model, load_file(weights))
     prefill_replay(model, env_id, config.learning_starts, seed=config.seed)
     model.learning_starts = 0
+    with open(os.path.join(init_dir, INFO_FILE), encoding="utf-8") as f:  # the chain of policies, for the export
+        atomic_write_json(os.path.join(run_dir, INIT_INFO_FILE), json.load(f))
 
 
 def train_behaviour(config: BehaviourConfig, run_dir: str, export_dir: str | None = None,
@@ -302,7 +308,9 @@ def train_behaviour(config: BehaviourConfig, run_dir: str, export_dir: str | Non
     if state is None:
         state = {"wall_time_s": 0.0, "candidate": None, "done": False}
         if config.init_sha256 is not None:
-            _warm_start(config, model, env_id, init_dir)
+            _warm_start(config, model, env_id, init_dir, run_dir)
+    elif config.init_sha256 is not None:
+        model.learning_starts = 0  # its buffer was filled by the warm start's own policy
     log = _read_log(run_dir)
     if state["done"]:
         return export_policy(config, run_dir, export_dir)
@@ -320,9 +328,12 @@ def train_behaviour(config: BehaviourConfig, run_dir: str, export_dir: str | Non
     started = time.time() - state["wall_time_s"]
     bar = tqdm(total=config.max_timesteps, initial=model.num_timesteps, desc=f"SAC {config.robot}", unit="step")
     progress = _ProgressCallback(bar)
+    evaluate_first = config.init_sha256 is not None and not log  # a warm start's own weights are candidate 0
     while model.num_timesteps < config.max_timesteps:
-        chunk = min(config.eval_every, config.max_timesteps - model.num_timesteps)
-        model.learn(chunk, callback=progress.callback, reset_num_timesteps=False, tb_log_name="behaviour_sac")
+        if not evaluate_first:
+            chunk = min(config.eval_every, config.max_timesteps - model.num_timesteps)
+            model.learn(chunk, callback=progress.callback, reset_num_timesteps=False, tb_log_name="behaviour_sac")
+        evaluate_first = False
         returns = rollout_returns(model, env_id, config.eval_episodes, seed=10_000 + config.seed,
                                   deterministic=config.eval_actions == "deterministic")
         score = float(normalized_score(env_id, returns.mean()))
@@ -392,6 +403,10 @@ def export_policy(config: BehaviourConfig, run_dir: str, export_dir: str | None 
         "sha256": file_sha256(weights_path),
         "command": behaviour_command(config),
     }
+    init_info = os.path.join(run_dir, INIT_INFO_FILE)
+    if os.path.exists(init_info):
+        with open(init_info, encoding="utf-8") as f:
+            record["warm_start"] = json.load(f)  # the policy this one was trained from, with its own record
     atomic_write_json(os.path.join(export_dir, INFO_FILE), record)
     return record
 
@@ -406,6 +421,9 @@ def behaviour_command(config: BehaviourConfig) -> str:
         cmd += " --init-from POLICY_DIR"
         note = f"  # POLICY_DIR: the policy with sha256 {config.init_sha256} ({config.init_timesteps} steps)"
         config = dataclasses.replace(config, init_sha256=None, init_timesteps=0)
+    if config.eval_actions == "stochastic" and config.eval_episodes != DATA_EVAL_EPISODES:
+        cmd += f" --eval-episodes {config.eval_episodes}"
+        config = dataclasses.replace(config, eval_episodes=DATA_EVAL_EPISODES)
     if config == BehaviourConfig.matching_d4rl(config.robot, seed=config.seed, max_timesteps=config.max_timesteps):
         return cmd + " --select data" + note
     if config == BehaviourConfig(robot=config.robot, seed=config.seed, max_timesteps=config.max_timesteps):
@@ -450,23 +468,38 @@ def load_behaviour_policy(robot: str, env=None, policy_dir: str | None = None):
     return model, info
 
 
-def policy_table_row(robot: str, policy_dir: str | None = None, data_transitions: int = 20_000) -> dict:
-    """What a shipped policy is worth, measured now: its mean-action score (5 episodes, the
-    training evaluation's seeds) and the score of the source data it collects (sampled actions,
-    `data_transitions`, complete episodes), beside D4RL's medium-v2 dataset score."""
+# How a policy's data score is measured: a source collection with few envs, so that each env runs
+# many episodes. A collection's score averages its complete episodes, and the one each env leaves
+# unfinished at the budget is more often a long (good) one: with 16 envs and 20,000 transitions
+# (1,250 steps per env) Walker2d's data scored 46.6 where 200,000 transitions scored 63.3.
+DATA_SCORE_TRANSITIONS = 50_000
+DATA_SCORE_ENVS = 4
+
+
+def data_score(robot: str, policy_dir: str | None = None, transitions: int = DATA_SCORE_TRANSITIONS,
+               n_envs: int = DATA_SCORE_ENVS) -> float:
+    """The D4RL-normalized score of the source data a policy collects (sampled actions, seed 0)."""
     from odrl_envs.datasets.collection import collect_source
 
+    data = collect_source(robot, transitions, seed=0, n_envs=n_envs, policy_dir=policy_dir, progress=False)
+    return float(data.metadata["normalized_score"])
+
+
+def policy_table_row(robot: str, policy_dir: str | None = None, data_transitions: int = DATA_SCORE_TRANSITIONS) -> dict:
+    """What a shipped policy is worth, measured now: its mean-action score (5 episodes, the
+    training evaluation's seeds) and the score of the source data it collects (`data_score`),
+    beside D4RL's medium-v2 dataset score."""
     model, info = load_behaviour_policy(robot, policy_dir=policy_dir)
     config = config_from_json(info["config"])
     returns = rollout_returns(model, info["env_id"], 5, seed=10_000 + config.seed)
-    data = collect_source(robot, data_transitions, seed=0, policy_dir=policy_dir, progress=False)
+    n_envs = min(DATA_SCORE_ENVS, max(1, data_transitions // 1_000))
     return {
         "robot": robot,
         "timesteps": info.get("total_timesteps", info["timesteps"]),
         "selected_by": "data" if config.eval_actions == "stochastic" else "deterministic",
         "deterministic_return": float(returns.mean()),
         "deterministic_score": float(normalized_score(info["env_id"], returns.mean())),
-        "data_score": float(data.metadata["normalized_score"]),
+        "data_score": data_score(robot, policy_dir, data_transitions, n_envs),
         "d4rl_medium_score": D4RL_MEDIUM_SCORES[robot],
     }
 
