@@ -55,11 +55,10 @@ def test_shipped_policy_reproduces_its_first_recorded_evaluation(robot):
     assert returns[0] == pytest.approx(info["eval_returns"][0], rel=1e-4)
 
 
-# Known gaps, measured with `data_score` (and on the cpu preset's 200,000-transition store files):
-# Hopper's data score 54.7 (55.4), above D4RL's 44.3 + 8; Ant's 72.0 (69.6), below 80.3 - 8.
-# Strict: each mark must go when a policy that meets the band ships.
-_OUTSIDE_D4RL = {"Hopper": "data score 54.7, above D4RL's 44.3 by more than 8",
-                 "Ant": "data score 72.0, below D4RL's 80.3 by more than 8"}
+# A known gap, measured with `data_score` (and on the cpu preset's 200,000-transition store file):
+# Hopper's data score 54.7 (55.4), above D4RL's 44.3 + 8. Strict: the mark must go when a
+# policy that meets the band ships.
+_OUTSIDE_D4RL = {"Hopper": "data score 54.7, above D4RL's 44.3 by more than 8"}
 
 
 @pytest.mark.parametrize("robot", [pytest.param(r, marks=pytest.mark.xfail(strict=True, reason=_OUTSIDE_D4RL[r]))
