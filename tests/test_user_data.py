@@ -99,10 +99,11 @@ def test_target_qualities_random_medium_expert_on_small_budgets(tmp_path, monkey
     assert json.loads(capsys.readouterr().out)["data"]["target_quality"] == "random"
 
 
-@pytest.mark.parametrize("task", ["HalfCheetah-gravity-0.5", "Walker2d-friction-2.0", "Ant-morph-halflegs-easy"])
+@pytest.mark.parametrize("task", ["HalfCheetah-gravity-0.5", "Walker2d-friction-2.0", "Ant-friction-0.5"])
 def test_every_robot_collects_all_three_target_qualities(task, tmp_path, monkeypatch):
     # The three qualities on one task of each other robot (Hopper: the test above), recorded in the
-    # metadata with how they were made; uniform actions score below the medium policy.
+    # metadata with how they were made; uniform actions score below the medium policy (in a mild
+    # shift: on Ant-morph-halflegs-easy the unadapted source policy does worse than uniform actions).
     from odrl_envs import datasets
 
     monkeypatch.setenv("ODRL_DATA_DIR", str(tmp_path))
