@@ -111,7 +111,7 @@ def config_from_json(stored: dict) -> BehaviourConfig:
     unknown = sorted(set(stored) - known)
     if unknown:
         raise ValueError(f"behaviour config record has unknown fields {unknown}; was it written by a newer version?")
-    return BehaviourConfig(**{**stored, "net_arch": tuple(stored["net_arch"])})
+    return BehaviourConfig(**stored)  # __post_init__ turns the JSON list net_arch back into a tuple
 
 
 def source_env_id(robot: str) -> str:
