@@ -265,8 +265,9 @@ class Conv1dBlock(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         n = self.norm
         if torch.compiler.is_compiling():
-            # torch.compile fuses the plain ops itself (and differentiates them); same float32 output
-            return F.mish(n(self.conv(x)))
+            # torch.compile fuses the plain ops itself (and differentiates them); same float32 output.
+            # mish's one-exp form: inductor's vectorized tanh and log1p make F.mish 4x slower
+            return mish(n(self.conv(x)))
         return group_norm_mish(self.conv(x), n.weight, n.bias, n.num_groups, n.eps)
 
 

@@ -33,6 +33,12 @@ import torch
 from cedge_agent.config import GuidanceConfig
 from cedge_agent.diffusion import CosineSchedule, TrajectoryPrior
 
+def _FREEZING():
+    """Inductor's freezing for the compiled step only (a global setting would reach training graphs)."""
+    import torch._inductor.config as inductor_config
+
+    return inductor_config.patch(freezing=True)
+
 EnergyFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # (N, H, C), (1,) level -> (N,)
 DenoiseFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 
@@ -105,6 +111,10 @@ class GuidedSampler:
         self._step_fn: Callable | None = None  # the compiled step; None: eager
         self.compile_failed = False  # set when torch.compile failed and sampling runs eager
         if g.compile:
+            # freezing: the networks' weights become constants of the compiled step, so their bf16
+            # casts and layout changes happen once at compile time and linear layers run on
+            # prepacked oneDNN weights (1.9x per decision on this CPU; benchmarks/bench_sampler.py).
+            # A sampler therefore never sees later weight updates: build a new one after training.
             self._step_fn = torch.compile(self._step, dynamic=False)
             self._coef_t = {k: torch.tensor(c, device=self.device) for k, c in self._coef.items()}
 
@@ -225,7 +235,8 @@ class GuidedSampler:
         if self._step_fn is None:  # an earlier step of this call already fell back
             return self._step(*args)
         try:
-            return self._step_fn(*args)
+            with _FREEZING():  # compilation (first call per batch size) happens inside the call
+                return self._step_fn(*args)
         except Exception as exc:  # inductor needs a C++ compiler; never lose a run over it
             warnings.warn(f"GuidedSampler: torch.compile failed ({type(exc).__name__}: {exc}); sampling in eager mode",
                           RuntimeWarning, stacklevel=3)

@@ -146,6 +146,9 @@ def test_compiled_sampler_draws_the_eager_samples(planner):
             assert not sampler.compile_failed
     torch.testing.assert_close(out[True], out[False], rtol=1e-4, atol=1e-4)
     assert torch.equal(out[True][:, 0, : p.prior.obs_dim], first)  # inpainting still exact
+    import torch._inductor.config as inductor_config
+
+    assert not inductor_config.freezing  # the sampler's freezing never leaks into other compiled code
 
 
 def test_failed_compilation_falls_back_to_eager_once(planner):
