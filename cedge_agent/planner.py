@@ -26,6 +26,7 @@ from cedge_agent.config import GuidanceConfig
 from cedge_agent.diffusion import TrajectoryPrior
 from cedge_agent.energies import EnergySet
 from cedge_agent.sampler import GuidedSampler
+from cedge_agent.threads import LoadAwareThreads
 
 OBS_Z_CLIP = 1e3  # normalized observations are clipped to this many data standard deviations
 PLANNER_JSON = "planner.json"
@@ -70,6 +71,7 @@ class CEDGEPlanner:
             for p in self.energies.parameters():
                 p.requires_grad_(False)
         self.sampler = GuidedSampler.from_models(self.prior, self.energies, self.guidance)
+        self.threads = LoadAwareThreads()
         self.seed = int(seed)
         self.device = prior.device
         self._low = torch.as_tensor(action_space.low, dtype=torch.float32, device=self.device)
@@ -95,7 +97,8 @@ class CEDGEPlanner:
         # |z| <= OBS_Z_CLIP: an observation far outside the data still plans to finite actions
         first = self.prior.normalizer.normalize(obs.to(self.device, torch.float32)).clamp(-OBS_Z_CLIP, OBS_Z_CLIP)
         first = first.repeat_interleave(c, dim=0)
-        out = self.sampler.sample(first_obs=first, generator=generator or self.generator)
+        with self.threads.burst():  # fewer threads while other processes hold cores (cedge_agent.threads)
+            out = self.sampler.sample(first_obs=first, generator=generator or self.generator)
         traj = out.trajectories.view(b, c, self.prior.horizon, -1)
         if self.energies is not None:
             e_ret = self.sampler.evaluate_energies(out.trajectories, 0)["return"].view(b, c)

@@ -1,0 +1,85 @@
+"""Thread counts that follow the machine's load, for short repeated compute bursts (planner decisions).
+
+On a machine whose cores are shared with other busy processes, an intra-op thread pool as wide as
+the machine stalls: each parallel region waits for the thread that the scheduler parked behind the
+other process. Measured on this project's 2-core CPU (HalfCheetah, 10 envs x 64 candidates,
+benchmarks/bench_sampler.py --load): 13.3 env-decisions/s on 2 threads idle, 1.2 on 2 threads
+beside one busy process, 7.9 on 1 thread beside it.
+
+:class:`LoadAwareThreads` measures, during each burst, how many cores OTHER processes kept busy
+(Linux ``/proc/stat`` minus this process's own CPU time) and runs the next burst on the caller's
+thread count less those cores (never below one). Elsewhere (no ``/proc/stat``) it keeps the
+caller's count. The caller's setting is restored after every burst.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import time
+from collections.abc import Iterator
+
+import torch
+
+_PROC_STAT = "/proc/stat"
+
+
+def _busy_cpu_seconds(path: str = _PROC_STAT) -> float | None:
+    """Machine-wide busy CPU seconds so far (all cores; everything but idle and iowait), or None."""
+    try:
+        with open(path, encoding="ascii") as f:
+            fields = f.readline().split()
+        if not fields or fields[0] != "cpu":
+            return None
+        ticks = [int(v) for v in fields[1:9]]  # user nice system idle iowait irq softirq steal
+    except (OSError, ValueError):
+        return None
+    return (sum(ticks) - ticks[3] - ticks[4]) / os.sysconf("SC_CLK_TCK")
+
+
+def _own_cpu_seconds() -> float:
+    t = os.times()
+    return t.user + t.system
+
+
+class LoadAwareThreads:
+    """Context for one compute burst: ``with threads.burst(): ...``.
+
+    Args:
+        min_burst_s: bursts shorter than this are not measured (the kernel's tick counters are too
+            coarse for them); the earlier estimate stands.
+        cores: cores of this machine (default: the ones this process may run on).
+    """
+
+    def __init__(self, min_burst_s: float = 0.05, cores: int | None = None) -> None:
+        self.min_burst_s = float(min_burst_s)
+        if cores is None:
+            cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        self.cores = int(cores)
+        # cores other processes kept busy during recent bursts: an average over bursts (half weight
+        # on the newest), since one short burst's tick counts are coarse
+        self.others_busy = 0.0
+        self.last_threads: int | None = None
+
+    def choose(self, ceiling: int) -> int:
+        """Threads for the next burst under the caller's ``ceiling``."""
+        free = self.cores - round(self.others_busy)
+        return max(1, min(int(ceiling), free))
+
+    @contextlib.contextmanager
+    def burst(self) -> Iterator[int]:
+        ceiling = torch.get_num_threads()
+        n = self.choose(ceiling)
+        self.last_threads = n
+        busy0, own0, t0 = _busy_cpu_seconds(), _own_cpu_seconds(), time.perf_counter()
+        if n != ceiling:
+            torch.set_num_threads(n)
+        try:
+            yield n
+        finally:
+            if n != ceiling:
+                torch.set_num_threads(ceiling)
+            busy1, wall = _busy_cpu_seconds(), time.perf_counter() - t0
+            if busy0 is not None and busy1 is not None and wall >= self.min_burst_s:
+                others = (busy1 - busy0) - (_own_cpu_seconds() - own0)
+                self.others_busy = 0.5 * self.others_busy + 0.5 * max(0.0, others / wall)

@@ -1,0 +1,66 @@
+"""LoadAwareThreads: the planner's thread count follows other processes' load."""
+
+import os
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+
+from cedge_agent.threads import LoadAwareThreads, _busy_cpu_seconds
+
+
+def test_choice_leaves_the_cores_others_use():
+    t = LoadAwareThreads(cores=2)
+    assert t.choose(2) == 2  # nothing measured yet
+    t.others_busy = 1.0
+    assert t.choose(2) == 1
+    t.others_busy = 2.0
+    assert t.choose(2) == 1  # never below one
+    t.others_busy = 0.3
+    assert t.choose(2) == 2
+    assert t.choose(1) == 1  # the caller's count is the ceiling
+    big = LoadAwareThreads(cores=16)
+    big.others_busy = 3.0
+    assert big.choose(8) == 8 and big.choose(16) == 13
+
+
+def test_burst_sets_and_restores_the_callers_threads():
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        t = LoadAwareThreads(cores=2, min_burst_s=10.0)  # too long to be measured: the estimate stays
+        t.others_busy = 1.0
+        with t.burst() as n:
+            assert n == 1 and torch.get_num_threads() == 1
+        assert torch.get_num_threads() == 2 and t.others_busy == 1.0
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_proc_stat_parsing(tmp_path):
+    f = tmp_path / "stat"
+    hz = os.sysconf("SC_CLK_TCK")
+    # user nice system idle iowait irq softirq steal: busy = all but idle and iowait
+    f.write_text(f"cpu  {hz} {hz} {hz} 500 7 {hz} 0 {hz} 0 0\ncpu0 1 2 3 4\n")
+    assert _busy_cpu_seconds(str(f)) == pytest.approx(5.0)
+    f.write_text("intr 1 2 3\n")
+    assert _busy_cpu_seconds(str(f)) is None
+    assert _busy_cpu_seconds(str(tmp_path / "missing")) is None
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/stat") or (os.cpu_count() or 1) < 2, reason="needs Linux, 2+ cores")
+def test_a_busy_process_takes_a_thread_away():
+    t = LoadAwareThreads(cores=2)
+    busy = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        time.sleep(0.3)
+        for _ in range(3):  # idle bursts (sleeping): all the busy CPU time is another process's
+            with t.burst():
+                time.sleep(0.3)
+    finally:
+        busy.kill()
+        busy.wait()
+    assert t.others_busy > 0.6
+    assert t.choose(2) == 1
