@@ -49,9 +49,13 @@ class LoadAwareThreads:
         min_burst_s: bursts shorter than this are not measured (the kernel's tick counters are too
             coarse for them); the earlier estimate stands.
         cores: cores of this machine (default: the ones this process may run on).
+        enabled: False keeps the caller's thread count for every burst.
     """
 
-    def __init__(self, min_burst_s: float = 0.05, cores: int | None = None) -> None:
+    def __init__(self, min_burst_s: float = 0.05, cores: int | None = None, enabled: bool = True) -> None:
+        # enabled=False: every burst runs on the caller's count (bitwise-repeatable numerics: a
+        # matmul or reduction may round differently on another thread count)
+        self.enabled = bool(enabled)
         self.min_burst_s = float(min_burst_s)
         if cores is None:
             cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
@@ -63,6 +67,8 @@ class LoadAwareThreads:
 
     def choose(self, ceiling: int) -> int:
         """Threads for the next burst under the caller's ``ceiling``."""
+        if not self.enabled:
+            return int(ceiling)
         free = self.cores - round(self.others_busy)
         return max(1, min(int(ceiling), free))
 

@@ -21,6 +21,9 @@ def test_choice_leaves_the_cores_others_use():
     t.others_busy = 0.3
     assert t.choose(2) == 2
     assert t.choose(1) == 1  # the caller's count is the ceiling
+    off = LoadAwareThreads(cores=2, enabled=False)
+    off.others_busy = 1.0
+    assert off.choose(2) == 2
     big = LoadAwareThreads(cores=16)
     big.others_busy = 3.0
     assert big.choose(8) == 8 and big.choose(16) == 13
