@@ -62,6 +62,8 @@ def test_killed_training_resumes_from_its_checkpoint_and_exports(tmp_path):
     # one row per evaluation, continuing where the killed run stopped (no restart from 0)
     assert steps == list(range(200, 601, 200))
     assert steps[: len(stopped_at)] == stopped_at
+    with open(os.path.join(run_dir, "train_log.csv")) as f:  # the rewritten rows keep integer timesteps
+        assert [line.split(",")[0] for line in f.read().splitlines()[1:]] == [str(s) for s in steps]
     with open(os.path.join(export_dir, "info.json")) as f:
         info = json.load(f)
     assert info == json.loads(json.dumps(record)) and info["timesteps"] in steps

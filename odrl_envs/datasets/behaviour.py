@@ -232,7 +232,9 @@ def _read_log(run_dir: str) -> list[dict]:
     if not os.path.exists(path):
         return []
     with open(path, newline="", encoding="utf-8") as f:
-        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
+        # timesteps stay integers: a resumed run rewrites the whole log from these rows
+        return [{k: int(float(v)) if k == "timesteps" else float(v) for k, v in row.items()}
+                for row in csv.DictReader(f)]
 
 
 def _write_log(path: str, rows: list[dict]) -> None:
