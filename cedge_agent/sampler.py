@@ -33,14 +33,15 @@ import torch
 from cedge_agent.config import GuidanceConfig
 from cedge_agent.diffusion import CosineSchedule, TrajectoryPrior
 
-def _FREEZING():
+EnergyFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # (N, H, C), (1,) level -> (N,)
+DenoiseFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+def _freezing():
     """Inductor's freezing for the compiled step only (a global setting would reach training graphs)."""
     import torch._inductor.config as inductor_config
 
     return inductor_config.patch(freezing=True)
-
-EnergyFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # (N, H, C), (1,) level -> (N,)
-DenoiseFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 
 
 @dataclass
@@ -113,7 +114,7 @@ class GuidedSampler:
         if g.compile:
             # freezing: the networks' weights become constants of the compiled step, so their bf16
             # casts and layout changes happen once at compile time and linear layers run on
-            # prepacked oneDNN weights (1.9x per decision on this CPU; benchmarks/bench_sampler.py).
+            # prepacked oneDNN weights (1.6x per decision, HalfCheetah 1 env; benchmarks/bench_sampler.py).
             # A sampler therefore never sees later weight updates: build a new one after training.
             self._step_fn = torch.compile(self._step, dynamic=False)
             self._coef_t = {k: torch.tensor(c, device=self.device) for k, c in self._coef.items()}
@@ -235,7 +236,7 @@ class GuidedSampler:
         if self._step_fn is None:  # an earlier step of this call already fell back
             return self._step(*args)
         try:
-            with _FREEZING():  # compilation (first call per batch size) happens inside the call
+            with _freezing():  # compilation (first call per batch size) happens inside the call
                 return self._step_fn(*args)
         except Exception as exc:  # inductor needs a C++ compiler; never lose a run over it
             warnings.warn(f"GuidedSampler: torch.compile failed ({type(exc).__name__}: {exc}); sampling in eager mode",

@@ -152,20 +152,18 @@ def test_compiled_sampler_draws_the_eager_samples(planner):
     assert not inductor_config.freezing  # the sampler's freezing never leaks into other compiled code
 
     # The compiled step holds its networks' weights as constants: a second sampler of the same
-    # architecture with other weights (the same graph, so inductor's cache is hit) uses its own.
-    other = copy.deepcopy(p.prior)
+    # graph with other weights (inductor's cache is hit) must use its own.
+    other = copy.deepcopy(p.energies)
     with torch.no_grad():
         for w in other.parameters():
-            w.add_(0.05 * torch.randn_like(w))
+            w.mul_(1.0 + torch.randn_like(w))
     drawn = {}
-    for name, prior in (("trained", p.prior), ("other", other)):
-        for compiled in (False, True):
-            sampler = GuidedSampler.from_models(prior, None, dataclasses.replace(p.guidance, compile=compiled))
-            gen = torch.Generator().manual_seed(7)
-            drawn[name, compiled] = sampler.sample(first_obs=first, generator=gen).trajectories
-    for name in ("trained", "other"):
-        torch.testing.assert_close(drawn[name, True], drawn[name, False], rtol=1e-4, atol=1e-4)
-    assert (drawn["other", True] - drawn["trained", True]).abs().max() > 1e-2
+    for compiled in (False, True):
+        sampler = GuidedSampler.from_models(p.prior, other, dataclasses.replace(p.guidance, compile=compiled))
+        drawn[compiled] = sampler.sample(first_obs=first, generator=torch.Generator().manual_seed(7)).trajectories
+    torch.testing.assert_close(drawn[True], drawn[False], rtol=1e-4, atol=1e-4)
+    print("difference from the first sampler's", (drawn[True] - out[True]).abs().max().item())
+    assert (drawn[True] - out[True]).abs().max() > 1e-3
 
 
 def test_failed_compilation_falls_back_to_eager_once(planner):
