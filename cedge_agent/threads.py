@@ -63,7 +63,6 @@ class LoadAwareThreads:
         # cores other processes kept busy during recent bursts: an average over bursts (half weight
         # on the newest), since one short burst's tick counts are coarse
         self.others_busy = 0.0
-        self.last_threads: int | None = None
 
     def choose(self, ceiling: int) -> int:
         """Threads for the next burst under the caller's ``ceiling``."""
@@ -76,7 +75,6 @@ class LoadAwareThreads:
     def burst(self) -> Iterator[int]:
         ceiling = torch.get_num_threads()
         n = self.choose(ceiling)
-        self.last_threads = n
         busy0, own0, t0 = _busy_cpu_seconds(), _own_cpu_seconds(), time.perf_counter()
         if n != ceiling:
             torch.set_num_threads(n)

@@ -162,7 +162,6 @@ def test_compiled_sampler_draws_the_eager_samples(planner):
         sampler = GuidedSampler.from_models(p.prior, other, dataclasses.replace(p.guidance, compile=compiled))
         drawn[compiled] = sampler.sample(first_obs=first, generator=torch.Generator().manual_seed(7)).trajectories
     torch.testing.assert_close(drawn[True], drawn[False], rtol=1e-4, atol=1e-4)
-    print("difference from the first sampler's", (drawn[True] - out[True]).abs().max().item())
     assert (drawn[True] - out[True]).abs().max() > 1e-3
 
 

@@ -67,3 +67,15 @@ def test_a_busy_process_takes_a_thread_away():
         busy.wait()
     assert t.others_busy > 0.6
     assert t.choose(2) == 1
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/stat"), reason="needs Linux")
+def test_this_process_own_work_is_not_counted_as_others():
+    t = LoadAwareThreads(cores=2)
+    for _ in range(3):  # busy bursts of this process alone: its own CPU time is subtracted
+        with t.burst():
+            end = time.perf_counter() + 0.3
+            while time.perf_counter() < end:
+                pass
+    assert t.others_busy < 0.5
+    assert t.choose(2) == 2
