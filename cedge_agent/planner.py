@@ -32,6 +32,23 @@ OBS_Z_CLIP = 1e3  # normalized observations are clipped to this many data standa
 PLANNER_JSON = "planner.json"
 
 
+def graph_batch(b: int, graph_sizes: set[int]) -> int:
+    """The batch size a compiled sampler runs ``b`` envs at; adds it to ``graph_sizes`` when new.
+
+    A compiled step is one graph per batch size (two: guided and unguided steps), compiled on first
+    use (tens of seconds) and capped by dynamo's recompile limit. When envs leave an evaluation one
+    by one, ``b`` envs run on the smallest existing graph of at most 2b rows (the spare rows are
+    padding), else a graph of b rows is compiled: sizes n, then about n/2, n/4, ..., so at most
+    log2(n) + 2 graphs and never more than twice the work of the live envs. One env always gets
+    its own graph: the last episode of an evaluation and a single-env planner run longest.
+    """
+    fits = [s for s in graph_sizes if b <= s <= 2 * b] if b > 1 else []
+    if fits:
+        return min(fits)
+    graph_sizes.add(b)
+    return b
+
+
 class CEDGEPlanner:
     """SB3-style agent: ``predict(obs) -> (action, state)``.
 
@@ -72,6 +89,7 @@ class CEDGEPlanner:
                 p.requires_grad_(False)
         self.sampler = GuidedSampler.from_models(self.prior, self.energies, self.guidance)
         self.threads = LoadAwareThreads()
+        self._graph_sizes: set[int] = set()  # env batch sizes the compiled sampler has graphs for
         self.seed = int(seed)
         self.device = prior.device
         self._low = torch.as_tensor(action_space.low, dtype=torch.float32, device=self.device)
@@ -96,12 +114,16 @@ class CEDGEPlanner:
         b, c = obs.shape[0], self.guidance.n_candidates if self.energies is not None else 1
         # |z| <= OBS_Z_CLIP: an observation far outside the data still plans to finite actions
         first = self.prior.normalizer.normalize(obs.to(self.device, torch.float32)).clamp(-OBS_Z_CLIP, OBS_Z_CLIP)
+        rows = graph_batch(b, self._graph_sizes) if self.sampler.compiled else b
+        if rows > b:  # padding rows (copies of the first env) fill an existing compiled graph
+            first = torch.cat([first, first[:1].expand(rows - b, -1)])
         first = first.repeat_interleave(c, dim=0)
         with self.threads.burst():  # fewer threads while other processes hold cores (cedge_agent.threads)
             out = self.sampler.sample(first_obs=first, generator=generator or self.generator)
-        traj = out.trajectories.view(b, c, self.prior.horizon, -1)
+        real = out.trajectories[: b * c]  # env-major rows: the padding comes last
+        traj = real.view(b, c, self.prior.horizon, -1)
         if self.energies is not None:
-            e_ret = self.sampler.evaluate_energies(out.trajectories, 0)["return"].view(b, c)
+            e_ret = self.sampler.evaluate_energies(real, 0)["return"].view(b, c)
             best = e_ret.argmin(dim=1)
         else:
             best = torch.zeros(b, dtype=torch.long, device=self.device)

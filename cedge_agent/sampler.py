@@ -119,6 +119,11 @@ class GuidedSampler:
             self._step_fn = torch.compile(self._step, dynamic=False)
             self._coef_t = {k: torch.tensor(c, device=self.device) for k, c in self._coef.items()}
 
+    @property
+    def compiled(self) -> bool:
+        """Whether sampling runs the compiled step (one graph per batch size; False after a failed compile)."""
+        return self._step_fn is not None
+
     @classmethod
     def from_models(cls, prior: TrajectoryPrior, energies: "torch.nn.Module | None" = None,
                     guidance: GuidanceConfig | None = None) -> "GuidedSampler":

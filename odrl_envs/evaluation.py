@@ -130,6 +130,56 @@ def env_seed_base(seed: int, n_envs: int) -> int:
     return int(seed) * SEED_STRIDE
 
 
+def run_episodes(agent, task: str, episodes: int, n_envs: int, seed: int, deterministic: bool = True,
+                 env_kwargs: dict | None = None, on_step=None) -> tuple[list[float], list[int]]:
+    """Returns and lengths of `episodes` full episodes of `agent.predict` over `n_envs` envs.
+
+    The episodes, their seeds and the order they are reported in are those of SB3's
+    `evaluate_policy` on `make_vec_env(task, n_envs, seed)`: env i runs (episodes + i) // n_envs
+    episodes, its first reset seeded env_seed_base(seed) + i, later resets unseeded. Unlike
+    `evaluate_policy`, an env that has run its episodes leaves the batch: `predict` sees only the
+    live envs, so a planner stops paying for episodes whose results would be thrown away (Hopper
+    and Walker2d episodes end at very different times).
+    """
+    from stable_baselines3.common.monitor import Monitor
+
+    task_id = resolve_task_id(task)
+    kwargs = env_kwargs or {}
+    base = env_seed_base(seed, n_envs)
+    envs = [Monitor(gymnasium.make(task_id, **kwargs)) for _ in range(n_envs)]
+    try:
+        targets = [(episodes + i) // n_envs for i in range(n_envs)]
+        obs = [env.reset(seed=base + i)[0] for i, env in enumerate(envs)]
+        starts = np.ones(n_envs, dtype=bool)
+        finished = [0] * n_envs
+        returns: list[float] = []
+        lengths: list[int] = []
+        live = [i for i in range(n_envs) if targets[i] > 0]
+        while live:
+            actions, _ = agent.predict(np.stack([obs[i] for i in live]), state=None,
+                                       episode_start=starts[live], deterministic=deterministic)
+            actions = np.asarray(actions)
+            if actions.shape[0] != len(live):
+                raise ValueError(f"agent.predict returned {actions.shape[0]} actions for {len(live)} observations; "
+                                 "it must return one action per observation row (SB3's contract)")
+            for row, i in enumerate(live):
+                o, _, terminated, truncated, info = envs[i].step(actions[row])
+                starts[i] = terminated or truncated
+                if starts[i]:  # Monitor's episode record: the return rounded to 6 decimals, as SB3 reports it
+                    returns.append(float(info["episode"]["r"]))
+                    lengths.append(int(info["episode"]["l"]))
+                    finished[i] += 1
+                    o, _ = envs[i].reset()
+                obs[i] = o
+                if on_step is not None:
+                    on_step(len(returns))
+            live = [i for i in live if finished[i] < targets[i]]
+    finally:
+        for env in envs:
+            env.close()
+    return returns, lengths
+
+
 def evaluate(
     agent,
     task: str,
@@ -140,13 +190,12 @@ def evaluate(
     env_kwargs: dict | None = None,
     progress: bool = True,
 ) -> EvaluationResult:
-    """Run `episodes` full episodes per seed with SB3's `evaluate_policy` over a vectorized env.
+    """Run `episodes` full episodes per seed over `n_envs` envs stepped together (`run_episodes`:
+    SB3 `evaluate_policy`'s episodes, with finished envs leaving the batch).
 
     Each seed seeds both the environments and, where the agent has one, its own sampler
     (`agent.set_random_seed(seed)` if present), so a result is reproducible.
     """
-    from stable_baselines3.common.evaluation import evaluate_policy
-
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     if n_envs < 1:
@@ -158,22 +207,21 @@ def evaluate(
     for seed in seeds:
         if hasattr(agent, "set_random_seed"):
             agent.set_random_seed(int(seed))
-        vec = make_vec_env(task_id, n_envs, int(seed), env_kwargs)
         bar = tqdm(desc=f"evaluate {task_id} seed {seed}", unit="env-step", disable=not progress)
 
-        def count_step(_locals, _globals, bar=bar):  # called once per env per vector step
-            bar.update(1)
-            if _locals.get("done"):
-                bar.set_postfix(episodes=int(sum(_locals["episode_counts"])) + 1)
+        shown = [0]  # episodes shown in the bar's postfix
 
-        returns, lengths = evaluate_policy(
-            agent, vec, n_eval_episodes=episodes, deterministic=deterministic, return_episode_rewards=True,
-            callback=count_step,
-        )
+        def count_step(done_episodes: int, bar=bar, shown=shown) -> None:  # once per env step
+            bar.update(1)
+            if done_episodes != shown[0]:
+                shown[0] = done_episodes
+                bar.set_postfix(episodes=done_episodes)
+
+        returns, lengths = run_episodes(agent, task_id, episodes, n_envs, int(seed), deterministic, env_kwargs,
+                                        on_step=count_step)
         bar.close()
-        vec.close()
-        all_returns.append([float(r) for r in returns])
-        all_lengths.append([int(n) for n in lengths])
+        all_returns.append(returns)
+        all_lengths.append(lengths)
         all_scores.append([float(s) for s in np.atleast_1d(normalized_score(task_id, np.asarray(returns)))])
     return EvaluationResult(
         task=task_id,

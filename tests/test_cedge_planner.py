@@ -165,6 +165,37 @@ def test_compiled_sampler_draws_the_eager_samples(planner):
     assert (drawn[True] - out[True]).abs().max() > 1e-3
 
 
+def test_graph_batch_reuses_graphs_of_at_most_twice_the_rows():
+    from cedge_agent.planner import graph_batch
+
+    for n in (1, 2, 5, 10, 37, 64):
+        sizes: set[int] = set()
+        for b in range(n, 0, -1):  # envs leave an evaluation one by one
+            rows = graph_batch(b, sizes)
+            assert b <= rows <= 2 * b and rows in sizes
+            assert rows == b or b > 1  # one env always runs alone
+        assert len(sizes) <= int(np.log2(n)) + 2, (n, sorted(sizes))
+    assert graph_batch(3, {10, 5}) == 5 and graph_batch(12, {10, 5}) == 12 and graph_batch(1, {2}) == 1
+
+
+def test_compiled_planner_pads_a_shrunk_batch_onto_its_graph(planner):
+    """After 3 envs, 2 envs run on the 3-row graph: their plans are the eager plans of [o0, o1, o0]."""
+    import dataclasses
+
+    p, _, src = planner
+    compiled = CEDGEPlanner(p.prior, p.energies, dataclasses.replace(p.guidance, compile=True), p.action_space)
+    eager = CEDGEPlanner(p.prior, p.energies, p.guidance, p.action_space)
+    obs = torch.as_tensor(src["observations"][:3], dtype=torch.float32)
+    compiled.plan(obs)
+    if not compiled.sampler.compiled:
+        pytest.skip("torch.compile is unavailable here (no C++ compiler)")
+    act, chosen = compiled.plan(obs[:2], torch.Generator().manual_seed(4))
+    assert compiled._graph_sizes == {3}
+    act_e, chosen_e = eager.plan(torch.cat([obs[:2], obs[:1]]), torch.Generator().manual_seed(4))
+    assert act.shape == (2, 6) and chosen.shape == (2, 4, 23)
+    torch.testing.assert_close(chosen, chosen_e[:2], rtol=1e-4, atol=1e-4)
+
+
 def test_failed_compilation_falls_back_to_eager_once(planner):
     """A compiled step that cannot be built: one warning, then the eager samples, then eager for good."""
     import dataclasses

@@ -54,6 +54,51 @@ def test_evaluation_seeds_give_independent_episodes():
     assert len(returns) == 30 and len(set(returns)) == 30
 
 
+class LinearAgent:
+    """A deterministic, state-dependent predict()-agent that records the batch sizes it is asked for."""
+
+    def __init__(self, obs_dim, act_dim, seed=0):
+        self.w = np.random.default_rng(seed).normal(0, 0.5, (obs_dim, act_dim))
+        self.batches = []
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=False):
+        obs = np.atleast_2d(observation)
+        self.batches.append(len(obs))
+        return np.tanh(obs @ self.w).astype(np.float32), state
+
+
+def test_evaluate_runs_sb3_evaluate_policys_episodes_and_drops_finished_envs():
+    # Hopper episodes end when it falls, at different steps per env: the returns, lengths and their
+    # order must be SB3's, while finished envs leave the batch instead of being stepped on.
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    from odrl_envs.evaluation import make_vec_env
+
+    kw = {"max_episode_steps": 200}
+    vec = make_vec_env("Hopper-source", 3, seed=2, env_kwargs=kw)
+    sb3_agent = LinearAgent(11, 3)
+    returns, lengths = evaluate_policy(sb3_agent, vec, n_eval_episodes=7, deterministic=True,
+                                       return_episode_rewards=True)
+    vec.close()
+    agent = LinearAgent(11, 3)
+    result = evaluate(agent, "Hopper-source", episodes=7, seeds=[2], n_envs=3, env_kwargs=kw, progress=False)
+    assert result.returns[0] == [float(r) for r in returns]
+    assert result.lengths[0] == [int(n) for n in lengths]
+    assert len(set(lengths)) > 1  # the episodes did end at different times
+    assert agent.batches[0] == 3 and agent.batches[-1] == 1 and sorted(agent.batches, reverse=True) == agent.batches
+    assert sum(agent.batches) == sum(lengths)  # every predicted action was used by a live episode
+    assert sum(sb3_agent.batches) > sum(lengths)  # SB3 kept stepping finished envs
+
+
+def test_evaluate_refuses_an_agent_that_returns_the_wrong_number_of_actions():
+    class OneAction(ConstantAgent):
+        def predict(self, observation, state=None, episode_start=None, deterministic=False):
+            return self.action[None], state
+
+    with pytest.raises(ValueError, match="returned 1 actions for 2 observations"):
+        evaluate(OneAction(np.zeros(6)), "HalfCheetah-source", episodes=2, n_envs=2, progress=False)
+
+
 def test_evaluate_rejects_bad_counts():
     with pytest.raises(ValueError, match="episodes"):
         evaluate(ConstantAgent(np.zeros(6)), "HalfCheetah-source", episodes=0)
