@@ -60,15 +60,25 @@ class LoadAwareThreads:
         if cores is None:
             cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
         self.cores = int(cores)
-        # cores other processes kept busy during recent bursts: an average over bursts (half weight
-        # on the newest), since one short burst's tick counts are coarse
+        # cores other processes kept busy during recent bursts (see record)
         self.others_busy = 0.0
+
+    def record(self, others_busy: float) -> None:
+        """Take one burst's measurement of the cores other processes kept busy.
+
+        A rise is taken at once (one burst on every core beside a busy process costs several
+        normal ones: Walker2d, 1 env, 0.65 s idle against about 5 s), a fall at half weight (one
+        short burst's tick counts are coarse)."""
+        m = max(0.0, float(others_busy))
+        self.others_busy = m if m > self.others_busy else 0.5 * (self.others_busy + m)
 
     def choose(self, ceiling: int) -> int:
         """Threads for the next burst under the caller's ``ceiling``."""
         if not self.enabled:
             return int(ceiling)
-        free = self.cores - round(self.others_busy)
+        # a core counts as taken from 0.35 busy: one busy process beside a burst on all c cores
+        # gets only about c / (c + 1) of a core (0.67 on 2 cores), so the measured share understates it
+        free = self.cores - int(self.others_busy + 0.65)
         return max(1, min(int(ceiling), free))
 
     @contextlib.contextmanager
@@ -86,4 +96,4 @@ class LoadAwareThreads:
             busy1, wall = _busy_cpu_seconds(), time.perf_counter() - t0
             if busy0 is not None and busy1 is not None and wall >= self.min_burst_s:
                 others = (busy1 - busy0) - (_own_cpu_seconds() - own0)
-                self.others_busy = 0.5 * self.others_busy + 0.5 * max(0.0, others / wall)
+                self.record(others / wall)

@@ -29,6 +29,20 @@ def test_choice_leaves_the_cores_others_use():
     assert big.choose(8) == 8 and big.choose(16) == 13
 
 
+def test_a_rise_in_load_is_taken_at_once_a_fall_at_half_weight():
+    t = LoadAwareThreads(cores=2)
+    t.record(0.67)  # one busy process beside a 2-thread burst on 2 cores
+    assert t.others_busy == pytest.approx(0.67) and t.choose(2) == 1
+    t.record(1.0)
+    assert t.others_busy == pytest.approx(1.0)
+    t.record(0.0)  # it left: one burst later the estimate is halved, still one thread
+    assert t.others_busy == pytest.approx(0.5) and t.choose(2) == 1
+    t.record(0.0)
+    assert t.others_busy == pytest.approx(0.25) and t.choose(2) == 2
+    t.record(-0.2)  # tick rounding can make the difference negative
+    assert t.others_busy == pytest.approx(0.125)
+
+
 def test_burst_sets_and_restores_the_callers_threads():
     before = torch.get_num_threads()
     try:
