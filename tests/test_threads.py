@@ -85,6 +85,12 @@ def test_a_busy_process_takes_a_thread_away():
 
 @pytest.mark.skipif(not os.path.exists("/proc/stat"), reason="needs Linux")
 def test_this_process_own_work_is_not_counted_as_others():
+    quiet = LoadAwareThreads(cores=2)
+    for _ in range(2):  # sleeping bursts: what the rest of the machine does right now
+        with quiet.burst():
+            time.sleep(0.3)
+    if quiet.others_busy > 0.3:
+        pytest.skip(f"other processes keep {quiet.others_busy:.2f} cores busy: this test needs a quiet machine")
     t = LoadAwareThreads(cores=2)
     for _ in range(3):  # busy bursts of this process alone: its own CPU time is subtracted
         with t.burst():
