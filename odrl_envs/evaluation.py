@@ -105,14 +105,19 @@ def rollout_returns(agent, env, episodes: int, seed: int = 0, *, deterministic: 
     return np.asarray(returns)
 
 
+def _monitored_env(task_id: str, env_kwargs: dict | None):
+    """One Monitor-wrapped env: Monitor records each episode's return and length, as SB3 reports them."""
+    from stable_baselines3.common.monitor import Monitor
+
+    return Monitor(gymnasium.make(task_id, **(env_kwargs or {})))
+
+
 def make_vec_env(task: str, n_envs: int, seed: int, env_kwargs: dict | None = None):
     """An SB3 DummyVecEnv of `n_envs` Monitor-wrapped copies of `task`, seeded seed, seed+1, ..."""
-    from stable_baselines3.common.monitor import Monitor
     from stable_baselines3.common.vec_env import DummyVecEnv
 
     task_id = resolve_task_id(task)
-    kwargs = env_kwargs or {}
-    vec = DummyVecEnv([lambda: Monitor(gymnasium.make(task_id, **kwargs)) for _ in range(n_envs)])
+    vec = DummyVecEnv([lambda: _monitored_env(task_id, env_kwargs) for _ in range(n_envs)])
     vec.seed(env_seed_base(seed, n_envs))
     return vec
 
@@ -141,12 +146,9 @@ def run_episodes(agent, task: str, episodes: int, n_envs: int, seed: int, determ
     live envs, so a planner stops paying for episodes whose results would be thrown away (Hopper
     and Walker2d episodes end at very different times).
     """
-    from stable_baselines3.common.monitor import Monitor
-
     task_id = resolve_task_id(task)
-    kwargs = env_kwargs or {}
     base = env_seed_base(seed, n_envs)
-    envs = [Monitor(gymnasium.make(task_id, **kwargs)) for _ in range(n_envs)]
+    envs = [_monitored_env(task_id, env_kwargs) for _ in range(n_envs)]
     try:
         targets = [(episodes + i) // n_envs for i in range(n_envs)]
         obs = [env.reset(seed=base + i)[0] for i, env in enumerate(envs)]
@@ -169,7 +171,8 @@ def run_episodes(agent, task: str, episodes: int, n_envs: int, seed: int, determ
                     returns.append(float(info["episode"]["r"]))
                     lengths.append(int(info["episode"]["l"]))
                     finished[i] += 1
-                    o, _ = envs[i].reset()
+                    if finished[i] < targets[i]:  # an env that is done leaves unreset
+                        o, _ = envs[i].reset()
                 obs[i] = o
                 if on_step is not None:
                     on_step(len(returns))
