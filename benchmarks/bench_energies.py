@@ -3,6 +3,13 @@ model) at a preset, and where a training step's time goes.
 
     python benchmarks/bench_energies.py                       # HalfCheetah, cpu preset, 1 thread
     python benchmarks/bench_energies.py --robot Walker2d --steps 100 --threads 2
+    python benchmarks/bench_energies.py --validate --task HalfCheetah-gravity-0.5   # recipes, real data
+
+With ``--validate`` it trains the energies of a real task (the store's datasets, the last 2% of
+source and 20% of target episodes held out) with the preset's recipe and with each candidate
+recipe (``--recipe`` overrides of the energy config; the default is the large-batch bfloat16 one),
+and prints each recipe's wall time, its speed-up against the preset (target: 4x) and its
+validation losses next to the preset's (target: none worse than the preset's by more than 2%).
 
 Data are random D4RL-layout transitions (speed does not depend on their values) and the prior has
 fresh weights. Prints end-to-end steps/s of ``train_energies`` (which includes batch sampling,
@@ -24,7 +31,9 @@ import torch
 from cedge_agent.config import make_config
 from cedge_agent.data import GaussianNormalizer
 from cedge_agent.diffusion import TrajectoryPrior
-from cedge_agent.energies import EnergySet, train_energies
+from cedge_agent.data import SegmentDataset
+from cedge_agent.energies import EnergySet, train_energies, validation_losses
+from cedge_agent.pipeline import apply_overrides, preset_config
 
 DIMS = {"HalfCheetah": (17, 6), "Walker2d": (17, 6), "Hopper": (11, 3)}
 
@@ -80,15 +89,68 @@ def breakdown(es: EnergySet, prior: TrajectoryPrior, batch: int, dyn_batch: int,
     return out
 
 
+# 4x the samples per step in a quarter of the steps, bf16 autocast on every energy, warm-up + cosine
+FAST_RECIPE = ("batch_size=256", "steps=1500", "dtype=bfloat16", "dynamics_dtype=bfloat16", "dynamics_batch_size=1024",
+               "lr=2e-3", "warmup_steps=100", "lr_final_ratio=0.05")
+SPEEDUP_TARGET, LOSS_TOLERANCE = 4.0, 0.02
+
+
+def validate(args) -> None:
+    from odrl_envs import datasets
+    from odrl_envs.datasets.episodes import split_episodes
+
+    cfg = make_config(args.preset, args.task)
+    dc = preset_config(args.preset, args.task).data  # the preset's datasets, as train.py loads them
+    source = datasets.load(args.task, kind="source", n_transitions=dc.source_transitions, seed=dc.seed)
+    target = datasets.load(args.task, kind="target", n_transitions=dc.target_transitions, seed=dc.seed,
+                           finetune_steps=dc.target_finetune_steps, quality=dc.target_quality)
+    (src_tr, src_va), (trg_tr, trg_va) = split_episodes(source, 0.02), split_episodes(target, 0.2)
+    od, ad = src_tr["observations"].shape[1], src_tr["actions"].shape[1]
+    torch.manual_seed(0)
+    prior = TrajectoryPrior(cfg.prior, od, ad, GaussianNormalizer.fit(src_tr["observations"]))
+    H, norm, g = prior.horizon, prior.normalizer, cfg.energy.gamma
+    sets = [SegmentDataset(d, H, norm, g, "cpu", name) for d, name in
+            ((src_tr, "source"), (trg_tr, "target"), (src_va, "source held out"), (trg_va, "target held out"))]
+    print(f"{args.task} preset={args.preset} threads={args.threads} load average {os.getloadavg()[0]:.2f}; "
+          f"train {len(src_tr['rewards'])} + {len(trg_tr['rewards'])}, held out {len(src_va['rewards'])} + "
+          f"{len(trg_va['rewards'])} transitions")
+    recipes = [("preset", ())] + [(" ".join(r), tuple(r)) for r in (args.recipe or [FAST_RECIPE])]
+    base = None
+    for name, recipe in recipes:
+        c = apply_overrides(cfg, [f"energy.{item}" for item in recipe])
+        with tempfile.TemporaryDirectory() as tmp:
+            t = time.perf_counter()
+            es = train_energies(sets[0], sets[1], prior, c, tmp, progress=False)
+            wall = time.perf_counter() - t
+        val = validation_losses(es, prior, sets[2], sets[3])
+        if base is None:
+            base = (wall, val)
+            verdict = ""
+        else:
+            worse = [k for k, v in val.items() if v > base[1][k] + LOSS_TOLERANCE * abs(base[1][k])]
+            verdict = (f"  speed-up {base[0] / wall:.2f}x (target {SPEEDUP_TARGET:g}x: "
+                       f"{'met' if base[0] / wall >= SPEEDUP_TARGET else 'missed'}); validation "
+                       f"{'no worse' if not worse else 'worse on ' + ', '.join(worse)}")
+        print(f"[{name}] {c.energy.steps} steps x batch {c.energy.batch_size}: {wall:.0f} s; validation "
+              + ", ".join(f"{k} {v:.4f}" for k, v in val.items()) + verdict, flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--robot", default="HalfCheetah", choices=sorted(DIMS))
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--steps", type=int, default=300, help="train_energies steps timed end to end")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--validate", action="store_true", help="compare training recipes on a real task's held-out data")
+    ap.add_argument("--task", default="HalfCheetah-gravity-0.5", help="with --validate: the task whose data to use")
+    ap.add_argument("--recipe", nargs="+", action="append", metavar="FIELD=VALUE",
+                    help="with --validate: a candidate recipe (energy config overrides); repeat for several")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)
+    if args.validate:
+        validate(args)
+        return
     od, ad = DIMS[args.robot]
     cfg = make_config(args.preset, args.robot)
     ec = cfg.energy

@@ -147,12 +147,23 @@ class EnergyConfig:
     dynamics_standardize: bool = False  # learn the one-step change standardized per dimension
     dynamics_lr: float | None = None  # its own Adam group: this lr, no weight decay, warm-up + cosine
     dynamics_dtype: Literal["float32", "bfloat16"] = "float32"  # autocast of its training step
+    # its own number of training steps (None: ``steps``): a regression trained to precision needs
+    # many small steps, the classifiers and the return energy do as well with few large ones
+    dynamics_steps: int | None = None
+    # autocast of the domain, return and policy energies' training step (fp32 master weights; losses
+    # and the policy's log-density in fp32): AMX runs bf16 matrix work several times faster
+    dtype: Literal["float32", "bfloat16"] = "float32"
+    # learning-rate schedule of the three energies: None = constant (as before); a step count =
+    # linear warm-up over it, then cosine to lr * lr_final_ratio (what lets large batches use few steps)
+    warmup_steps: int | None = None
+    lr_final_ratio: float = 1.0
 
     def __post_init__(self) -> None:
         check_fields(self, {
             "dynamics": boolean, "dynamics_hidden": integer(1, 8192), "dynamics_batch_size": integer(1, 65_536),
             "dynamics_target_batch_size": optional(integer(0, 65_536)), "dynamics_standardize": boolean,
-            "dynamics_lr": optional(number(0, 1, lo_open=True)), "dynamics_dtype": DTYPE,
+            "dynamics_lr": optional(number(0, 1, lo_open=True)), "dynamics_dtype": DTYPE, "dtype": DTYPE,
+            "dynamics_steps": optional(STEPS), "warmup_steps": optional(integer(0, 100_000_000)), "lr_final_ratio": number(0, 1),
             "hidden": integer(1, 4096), "return_kernel_size": integer(1, 31),
             "return_base_channels": optional(integer(1, 512)), "gamma": number(0, 1), "return_target": one_of("segment", "rtg"),
             "lr": number(0, 1, lo_open=True), "weight_decay": number(0, 10), "batch_size": integer(2, 65_536),
@@ -169,7 +180,8 @@ class EnergyConfig:
 ENERGY_LATER_DEFAULTS: dict[str, Any] = {"return_base_channels": None, "domain_noise": False, "dynamics": False,
                                          "dynamics_hidden": 512, "dynamics_batch_size": 256,
                                          "dynamics_target_batch_size": None, "dynamics_standardize": False,
-                                         "dynamics_lr": None, "dynamics_dtype": "float32"}
+                                         "dynamics_lr": None, "dynamics_dtype": "float32", "dtype": "float32",
+                                         "dynamics_steps": None, "warmup_steps": None, "lr_final_ratio": 1.0}
 
 
 def energy_dict(config: EnergyConfig) -> dict[str, Any]:

@@ -304,6 +304,50 @@ def return_loss(energies: EnergySet, prior: TrajectoryPrior, x0: torch.Tensor, t
     return F.mse_loss(r.net(xk, k.float()), (target - r.ret_mean) / r.ret_std)
 
 
+def energy_losses(es: EnergySet, prior: TrajectoryPrior, src: SegmentDataset, trg: SegmentDataset, key,
+                  batch: int, generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One batch's domain, return and policy losses (fp32 scalars): ``batch`` source + ``batch``
+    target transitions (or segments, with ``domain_noise``) for the classifiers, batch / 2 + batch / 2
+    segments for the return energy (target: ``key(dataset)``), ``batch`` source (s, a) for the policy."""
+    if es.config.domain_noise:
+        l_dom = noised_domain_loss(es, prior, src.segments(src.sample_segment_idx(batch, generator)),
+                                   trg.segments(trg.sample_segment_idx(batch, generator)), generator)
+    else:
+        l_dom = es.domain.loss(src.sample_transitions(batch, generator), trg.sample_transitions(batch, generator))
+    i_s, i_t = src.sample_segment_idx(batch // 2, generator), trg.sample_segment_idx(batch - batch // 2, generator)
+    x0 = torch.cat([src.segments(i_s), trg.segments(i_t)])
+    y = torch.cat([key(src)[i_s], key(trg)[i_t]])
+    l_ret = return_loss(es, prior, x0, y, generator)
+    s, a, _ = src.sample_transitions(batch, generator)
+    l_pol = -es.policy.policy.log_prob(s, a).float().mean()
+    return l_dom.float(), l_ret.float(), l_pol
+
+
+@torch.no_grad()
+def validation_losses(es: EnergySet, prior: TrajectoryPrior, source: SegmentDataset, target: SegmentDataset,
+                      n: int = 4096, seed: int = 0) -> dict[str, float]:
+    """The training losses on held-out data, in float32 with a fixed generator, so two training
+    recipes can be compared on the same draws: domain (the two classifiers' summed BCE on ``n``
+    source + ``n`` target rows), return (standardized MSE on n / 2 + n / 2 noised segments), policy
+    (NLL of ``n`` source actions) and, with a dynamics model, dynamics (standardized next-state MSE of
+    its head in normalized-state units, on ``n`` target transitions; on source ones for a source model)."""
+    was_training = es.training
+    es.eval()
+    gen = torch.Generator(device=source.device)
+    gen.manual_seed(seed)
+    key = (lambda d: d.seg_return) if es.config.return_target == "segment" else (lambda d: d.rtg)
+    l_dom, l_ret, l_pol = energy_losses(es, prior, source, target, key, n, gen)
+    out = {"domain": float(l_dom), "return": float(l_ret), "policy": float(l_pol)}
+    if es.dynamics is not None:
+        source_head = es.config.dynamics_target_batch_size == 0
+        s, a, s2 = (source if source_head else target).sample_transitions(n, gen)
+        # in normalized-state units, not the training loss's (which divides by delta_std when
+        # standardized), so models of either parametrization compare
+        out["dynamics"] = float((es.dynamics.predict(s, a, 0.0 if source_head else 1.0).float() - s2).pow(2).mean())
+    es.train(was_training)
+    return out
+
+
 def train_energies(
     source: SegmentDataset | Mapping[str, np.ndarray],
     target: SegmentDataset | Mapping[str, np.ndarray],
@@ -344,6 +388,9 @@ def train_energies(
         datasets.append(d)
     src, trg = datasets
     total = int(ec.steps if steps is None else steps)
+    # the dynamics model's own step count, scaled with ``steps`` when that overrides the config's
+    dyn_total = total if ec.dynamics_steps is None else max(1, round(ec.dynamics_steps * total / ec.steps))
+    n_loop = max(total, dyn_total) if ec.dynamics else total
     os.makedirs(run_dir, exist_ok=True)
     save_json(os.path.join(run_dir, "config.json"), config.to_dict())
     torch.manual_seed(config.seed + 1)
@@ -388,48 +435,46 @@ def train_energies(
     fields = ["step", "domain_loss", "return_loss", "policy_nll"] + (["dynamics_mse"] if ec.dynamics else [])
     log = CsvLog(os.path.join(run_dir, "energies_train.csv"), fields, resume_step=start, tag="energies")
     es.train()
-    acc = torch.zeros(4, device=device)
-    n_acc = 0
+    acc, counts = torch.zeros(4, device=device), torch.zeros(4, device=device)
     bs = ec.batch_size
-    bar = tqdm(range(start, total), initial=start, total=total, desc="energies", disable=not progress)
+    bar = tqdm(range(start, n_loop), initial=start, total=n_loop, desc="energies", disable=not progress)
+    autocast = torch.autocast(device.type, torch.bfloat16, enabled=ec.dtype == "bfloat16")
+    zero = torch.zeros((), device=device)
     for step in bar:
-        if ec.domain_noise:
-            l_dom = noised_domain_loss(es, prior, src.segments(src.sample_segment_idx(bs, gen)),
-                                       trg.segments(trg.sample_segment_idx(bs, gen)), gen)
-        else:
-            l_dom = es.domain.loss(src.sample_transitions(bs, gen), trg.sample_transitions(bs, gen))
-        i_s, i_t = src.sample_segment_idx(bs // 2, gen), trg.sample_segment_idx(bs - bs // 2, gen)
-        x0 = torch.cat([src.segments(i_s), trg.segments(i_t)])
-        y = torch.cat([key(src)[i_s], key(trg)[i_t]])
-        l_ret = return_loss(es, prior, x0, y, gen)
-        s, a, _ = src.sample_transitions(bs, gen)
-        l_pol = -es.policy.policy.log_prob(s, a).mean()
-        loss = l_dom + l_ret + l_pol
-        l_dyn = torch.zeros((), device=device)
-        if es.dynamics is not None:
+        loss = zero
+        l_dom = l_ret = l_pol = l_dyn = zero
+        if step < total:
+            if ec.warmup_steps is not None:
+                opt.param_groups[0]["lr"] = ec.lr * lr_factor(step, total, ec.warmup_steps, ec.lr_final_ratio)
+            with autocast:
+                l_dom, l_ret, l_pol = energy_losses(es, prior, src, trg, key, bs, gen)
+            loss = l_dom + l_ret + l_pol
+        if es.dynamics is not None and step < dyn_total:
             if dyn_group:
-                opt.param_groups[1]["lr"] = ec.dynamics_lr * lr_factor(step, total, DYNAMICS_WARMUP, DYNAMICS_LR_FINAL)
+                opt.param_groups[1]["lr"] = ec.dynamics_lr * lr_factor(step, dyn_total, DYNAMICS_WARMUP, DYNAMICS_LR_FINAL)
             with torch.autocast(device.type, torch.bfloat16, enabled=ec.dynamics_dtype == "bfloat16"):
                 l_dyn = es.dynamics.loss(src.sample_transitions(ec.dynamics_batch_size, gen),
                                          trg.sample_transitions(tb, gen) if tb > 0 else None)
             loss = loss + l_dyn
-        opt.zero_grad(set_to_none=True)
+        opt.zero_grad(set_to_none=True)  # a part past its step count has no gradient: Adam leaves it alone
         loss.backward()
         opt.step()
         acc += torch.stack([l_dom.detach(), l_ret.detach(), l_pol.detach(), l_dyn.detach()])
-        n_acc += 1
+        counts += torch.tensor([step < total] * 3 + [es.dynamics is not None and step < dyn_total], device=device)
         done = step + 1
-        if done % ec.log_every == 0 or done == total:
-            v = (acc / n_acc).tolist()  # host sync only at logging time
+        if done % ec.log_every == 0 or done == n_loop:
+            v = (acc / counts.clamp_min(1)).tolist()  # host sync only at logging time
+            live = (counts > 0).tolist()
             if not all(math.isfinite(x) for x in v):  # stop before NaN weights reach a checkpoint or the cache
                 raise FloatingPointError(f"energy training: losses (domain, return, policy, dynamics) are {v} by step "
                                          f"{done}; lower cedge.energy.lr (now {ec.lr:g})")
-            row = {"dynamics_mse": f"{v[3]:.6f}"} if ec.dynamics else {}
-            log.write(step=done, domain_loss=f"{v[0]:.6f}", return_loss=f"{v[1]:.6f}", policy_nll=f"{v[2]:.6f}", **row)
-            bar.set_postfix(dom=f"{v[0]:.3f}", ret=f"{v[1]:.3f}", pol=f"{v[2]:.3f}", **({"dyn": f"{v[3]:.4f}"} if ec.dynamics else {}))
+            text = [f"{x:.6f}" if on else "" for x, on in zip(v, live)]  # a part done training: empty cell
+            row = {"dynamics_mse": text[3]} if ec.dynamics else {}
+            log.write(step=done, domain_loss=text[0], return_loss=text[1], policy_nll=text[2], **row)
+            bar.set_postfix(dom=text[0][:5], ret=text[1][:5], pol=text[2][:6], **({"dyn": text[3][:6]} if ec.dynamics else {}))
             acc.zero_()
-            n_acc = 0
-        if done % ec.ckpt_every == 0 or done == total:
+            counts.zero_()
+        if done % ec.ckpt_every == 0 or done == n_loop:
             save_training_state(ckpt_path, {"ident": ident, "step": done, "model": es.state_dict(),
                                             "opt": opt.state_dict(), "gen": gen.get_state()})
     log.close()

@@ -35,3 +35,17 @@ def iter_episodes(data: Mapping[str, np.ndarray]) -> Iterator[dict[str, np.ndarr
     keys = [k for k, v in data.items() if hasattr(v, "__len__") and len(v) == n]
     for start, stop in episode_bounds(terminals, data["timeouts"]):
         yield {k: np.asarray(data[k][start:stop]) for k in keys}
+
+
+def split_episodes(data: Mapping[str, np.ndarray], holdout_fraction: float) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """(kept, held out): whole episodes, the last ones held out, about ``holdout_fraction`` of the
+    transitions and at least one episode on each side (a validation split that shares no episode)."""
+    if not 0.0 < holdout_fraction < 1.0:
+        raise ValueError(f"holdout_fraction must lie in (0, 1), got {holdout_fraction}")
+    bounds = episode_bounds(data["terminals"], data["timeouts"])
+    if len(bounds) < 2:
+        raise ValueError(f"cannot hold out whole episodes: the dataset has {len(bounds)} episode(s); need 2 or more")
+    n = bounds[-1][1]
+    cut = next((lo for lo, _ in bounds[1:] if lo >= n * (1.0 - holdout_fraction)), bounds[-1][0])
+    keys = [k for k in TRANSITION_KEYS if k in data]
+    return ({k: np.asarray(data[k])[:cut] for k in keys}, {k: np.asarray(data[k])[cut:n] for k in keys})
