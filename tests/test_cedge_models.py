@@ -362,3 +362,97 @@ def test_source_dynamics_recipe_standardizes_the_change_and_reads_the_source_hea
     assert back.content_hash() == es.content_hash() and back.dynamics.head == 0.0
     torch.testing.assert_close(back.dynamics.delta_std, f.delta_std)
 
+
+
+def _toy_dynamics_setup(tmp_path, **energy):
+    import dataclasses as dc
+
+    src, trg = toy_dynamics_dataset(0.0, seed=0), toy_dynamics_dataset(0.3, seed=1)
+    cfg = make_config("smoke", "HalfCheetah")
+    cfg = dc.replace(cfg, energy=dc.replace(cfg.energy, dynamics=True, dynamics_hidden=32, log_every=10, **energy))
+    prior = train_prior(src, cfg, str(tmp_path / "p"), steps=3, progress=False)
+    return src, trg, cfg, prior
+
+
+def test_dynamics_steps_train_the_dynamics_model_alone_and_leave_the_energies_as_at_their_last_step(tmp_path):
+    import csv
+    import dataclasses as dc
+
+    src, trg, cfg, prior = _toy_dynamics_setup(tmp_path, steps=20)
+    short = train_energies(src, trg, prior, cfg, str(tmp_path / "a"), progress=False)
+    longer_cfg = dc.replace(cfg, energy=dc.replace(cfg.energy, dynamics_steps=60))
+    longer = train_energies(src, trg, prior, longer_cfg, str(tmp_path / "b"), progress=False)
+    # the same draws for 20 steps, then only the dynamics model moves: Adam skips the energies
+    for name in ("domain", "ret", "policy"):
+        for (k, a), b in zip(getattr(short, name).state_dict().items(), getattr(longer, name).state_dict().values()):
+            torch.testing.assert_close(a, b, rtol=0, atol=0, msg=f"{name}.{k}")
+    assert not torch.equal(short.dynamics.net[0].weight, longer.dynamics.net[0].weight)
+    rows = list(csv.DictReader(open(tmp_path / "b" / "energies_train.csv")))
+    assert [int(r["step"]) for r in rows] == [10, 20, 30, 40, 50, 60]
+    assert all(r["domain_loss"] and r["policy_nll"] for r in rows[:2])
+    assert not any(r["domain_loss"] or r["return_loss"] or r["policy_nll"] for r in rows[2:])
+    assert all(r["dynamics_mse"] for r in rows) and float(rows[-1]["dynamics_mse"]) < float(rows[1]["dynamics_mse"])
+    # a shorter dynamics budget: the energies train to the end, the dynamics model stops at its step 10
+    shorter_cfg = dc.replace(cfg, energy=dc.replace(cfg.energy, dynamics_steps=10))
+    shorter = train_energies(src, trg, prior, shorter_cfg, str(tmp_path / "c"), progress=False)
+    ten = train_energies(src, trg, prior, cfg, str(tmp_path / "d"), steps=10, progress=False)
+    for (k, a), b in zip(ten.dynamics.state_dict().items(), shorter.dynamics.state_dict().values()):
+        if k != "sigma":
+            torch.testing.assert_close(a, b, rtol=0, atol=0, msg=k)
+    rows = list(csv.DictReader(open(tmp_path / "c" / "energies_train.csv")))
+    assert rows[0]["dynamics_mse"] and not rows[1]["dynamics_mse"] and rows[1]["domain_loss"]
+
+
+def test_energy_warmup_cosine_schedule_bf16_and_their_defaults_leave_hashes_alone(tmp_path):
+    import dataclasses as dc
+
+    from cedge_agent.checkpoints import load_training_state
+    from cedge_agent.config import EnergyConfig, energy_dict
+    from cedge_agent.diffusion import lr_factor
+
+    assert not {"dtype", "warmup_steps", "lr_final_ratio", "dynamics_steps"} & set(energy_dict(EnergyConfig()))
+    src, trg, cfg, prior = _toy_dynamics_setup(tmp_path, steps=30, warmup_steps=5, lr_final_ratio=0.1,
+                                               dtype="bfloat16", dynamics_dtype="bfloat16", dynamics_lr=2e-3)
+    assert {"dtype", "warmup_steps", "lr_final_ratio"} <= set(energy_dict(cfg.energy))
+    es = train_energies(src, trg, prior, cfg, str(tmp_path / "e"), progress=False)
+    groups = load_training_state(str(tmp_path / "e" / "energies_ckpt.pt"))["opt"]["param_groups"]
+    ec = cfg.energy
+    assert groups[0]["lr"] == pytest.approx(ec.lr * lr_factor(29, 30, 5, 0.1))  # the last step's rate
+    assert groups[0]["lr"] < 0.15 * ec.lr
+    back = EnergySet.load(str(tmp_path / "e" / "energies"), prior)
+    assert back.content_hash() == es.content_hash() and back.config == ec
+    x = torch.randn(4, prior.horizon, prior.transition_dim)
+    assert torch.isfinite(back.domain(x)).all() and torch.isfinite(back.ret(x, torch.zeros(4))).all()
+    with pytest.raises(ValueError, match="dtype"):
+        EnergyConfig(dtype="float16")
+
+
+def test_validation_losses_are_reproducible_fall_with_training_and_use_normalized_state_units(tmp_path):
+    import dataclasses as dc
+
+    from cedge_agent.energies import validation_losses
+
+    src, trg, cfg, prior = _toy_dynamics_setup(tmp_path, steps=200, lr=1e-3, dynamics_standardize=True)
+    es = train_energies(src, trg, prior, cfg, str(tmp_path / "e"), progress=False)
+    norm = prior.normalizer
+    v_src = SegmentDataset(toy_dynamics_dataset(0.0, n=600, seed=5), prior.horizon, norm, name="held-out source")
+    v_trg = SegmentDataset(toy_dynamics_dataset(0.3, n=600, seed=6), prior.horizon, norm, name="held-out target")
+    first = validation_losses(es, prior, v_src, v_trg, n=512, seed=3)
+    assert first == validation_losses(es, prior, v_src, v_trg, n=512, seed=3) and es.training is False
+    torch.manual_seed(0)
+    fresh = EnergySet(cfg.energy, prior)
+    fresh.dynamics.fit_delta(v_src.obs, v_src.next_obs)
+    fresh.ret.ret_mean.copy_(es.ret.ret_mean)
+    fresh.ret.ret_std.copy_(es.ret.ret_std)
+    untrained = validation_losses(fresh, prior, v_src, v_trg, n=512, seed=3)
+    for k in ("domain", "policy", "dynamics"):
+        assert first[k] < untrained[k], k
+    # the dynamics figure is the target head's next-state MSE in normalized units, not / delta_std
+    gen = torch.Generator().manual_seed(3)
+    from cedge_agent.energies import energy_losses
+    energy_losses(es, prior, v_src, v_trg, lambda d: d.rtg, 512, gen)  # the draws before it
+    s, a, s2 = v_trg.sample_transitions(512, gen)
+    with torch.no_grad():
+        mse = (es.dynamics.predict(s, a, 1.0) - s2).pow(2).mean().item()
+    assert first["dynamics"] == pytest.approx(mse, rel=1e-5)
+    assert not torch.allclose(es.dynamics.delta_std, torch.ones_like(es.dynamics.delta_std))
