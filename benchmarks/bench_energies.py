@@ -6,10 +6,11 @@ model) at a preset, and where a training step's time goes.
     python benchmarks/bench_energies.py --validate --task HalfCheetah-gravity-0.5   # recipes, real data
 
 With ``--validate`` it trains the energies of a real task (the store's datasets, the last 2% of
-source and 20% of target episodes held out) with the preset's recipe and with each candidate
-recipe (``--recipe`` overrides of the energy config; the default is the large-batch bfloat16 one),
-and prints each recipe's wall time, its speed-up against the preset (target: 4x) and its
-validation losses next to the preset's (target: none worse than the preset's by more than 2%).
+source and 20% of target episodes held out) with the plain recipe, the preset's and each candidate
+recipe (``--recipe`` overrides of the preset's energy config; default: the large-batch one),
+and prints each recipe's wall time, its speed-up against the plain recipe (6,000 steps of 64 in
+float32, constant lr: the one before; target 4x) and its validation losses next to the plain
+recipe's (target: none worse by more than 2%).
 
 Data are random D4RL-layout transitions (speed does not depend on their values) and the prior has
 fresh weights. Prints end-to-end steps/s of ``train_energies`` (which includes batch sampling,
@@ -57,22 +58,31 @@ def ms(fn, reps: int = 20) -> float:
     return (time.perf_counter() - t) / reps * 1e3
 
 
-def breakdown(es: EnergySet, prior: TrajectoryPrior, batch: int, dyn_batch: int, dtype: str) -> dict[str, float]:
+def breakdown(es: EnergySet, prior: TrajectoryPrior, batch: int, dyn_batch: int, dtype: str,
+              energy_dtype: str = "float32") -> dict[str, float]:
     od, ad, H = prior.obs_dim, prior.act_dim, prior.horizon
     x, k = torch.randn(2 * batch, H, od + ad), torch.randint(0, 21, (2 * batch,)).float()
     xr, kr = torch.randn(batch, H, od + ad), torch.randint(0, 21, (batch,)).float()
     s, a = torch.randn(batch, od), torch.rand(batch, ad) * 1.8 - 0.9
     S, A = torch.randn(dyn_batch, od), torch.rand(dyn_batch, ad) * 1.8 - 0.9
 
+    def autocast():  # as train_energies runs them
+        return torch.autocast("cpu", torch.bfloat16, enabled=energy_dtype == "bfloat16")
+
     def domain():
-        z1, z2 = es.domain.logits(x[:, :-1, :od], x[:, :-1, od:], x[:, 1:, :od], k.reshape(-1, 1, 1))
-        (z1.mean() + z2.mean()).backward()
+        with autocast():
+                z1, z2 = es.domain.logits(x[:, :-1, :od], x[:, :-1, od:], x[:, 1:, :od], k.reshape(-1, 1, 1))
+        (z1.float().mean() + z2.float().mean()).backward()
 
     def ret():
-        es.ret.net(xr, kr).mean().backward()
+        with autocast():
+            out = es.ret.net(xr, kr)
+        out.float().mean().backward()
 
     def policy():
-        (-es.policy.policy.log_prob(s, a).mean()).backward()
+        with autocast():
+            out = es.policy.policy.log_prob(s, a)
+        (-out.float().mean()).backward()
 
     out = {"domain": ms(domain), "return": ms(ret), "policy": ms(policy)}
     if es.dynamics is not None:
@@ -89,9 +99,14 @@ def breakdown(es: EnergySet, prior: TrajectoryPrior, batch: int, dyn_batch: int,
     return out
 
 
-# 4x the samples per step in a quarter of the steps, bf16 autocast on every energy, warm-up + cosine
-FAST_RECIPE = ("batch_size=256", "steps=1500", "dtype=bfloat16", "dynamics_dtype=bfloat16", "dynamics_batch_size=1024",
-               "lr=2e-3", "warmup_steps=100", "lr_final_ratio=0.05")
+# the recipe every energy trained with before the large-batch one (and H = 32's today): the baseline
+PLAIN_RECIPE = ("batch_size=64", "steps=6000", "lr=1e-3", "dtype=float32", "warmup_steps=none", "lr_final_ratio=1.0",
+                "dynamics_batch_size=256", "dynamics_steps=none", "dynamics_lr=none", "dynamics_dtype=float32")
+# 8x the rows per step for an eighth of the steps, bf16 autocast, warm-up + cosine; the dynamics model
+# its own 1,500 steps of 512 rows at lr 1e-2 (measured on HalfCheetah-gravity-0.5: 4.1x, every
+# validation loss lower; the policy trained on its synthetic data flipped in 4 of 10 episodes)
+LARGE_BATCH_RECIPE = ("batch_size=512", "steps=750", "lr=3e-3", "warmup_steps=50", "lr_final_ratio=0.05", "dtype=bfloat16",
+                      "dynamics_batch_size=512", "dynamics_steps=1500", "dynamics_lr=1e-2", "dynamics_dtype=bfloat16")
 SPEEDUP_TARGET, LOSS_TOLERANCE = 4.0, 0.02
 
 
@@ -114,10 +129,15 @@ def validate(args) -> None:
     print(f"{args.task} preset={args.preset} threads={args.threads} load average {os.getloadavg()[0]:.2f}; "
           f"train {len(src_tr['rewards'])} + {len(trg_tr['rewards'])}, held out {len(src_va['rewards'])} + "
           f"{len(trg_va['rewards'])} transitions")
-    recipes = [("preset", ())] + [(" ".join(r), tuple(r)) for r in (args.recipe or [FAST_RECIPE])]
-    base = None
+    recipes = [("plain 6,000 x 64", PLAIN_RECIPE), (f"{args.preset} preset", ())]
+    recipes += [(" ".join(r), tuple(r)) for r in args.recipe or [LARGE_BATCH_RECIPE]]
+    base, seen = None, []
     for name, recipe in recipes:
         c = apply_overrides(cfg, [f"energy.{item}" for item in recipe])
+        if c.energy in seen:  # e.g. a preset whose recipe is the plain one
+            print(f"[{name}] the same recipe as an earlier line")
+            continue
+        seen.append(c.energy)
         with tempfile.TemporaryDirectory() as tmp:
             t = time.perf_counter()
             es = train_energies(sets[0], sets[1], prior, c, tmp, progress=False)
@@ -164,11 +184,12 @@ def main() -> None:
         t = time.perf_counter()
         es = train_energies(src, trg, prior, cfg, tmp, steps=args.steps, progress=False)
         wall = time.perf_counter() - t
-    rate = args.steps / wall
-    print(f"train_energies: {rate:.1f} steps/s ({1e3 / rate:.1f} ms per step, setup included); "
-          f"the preset's {ec.steps} steps: {ec.steps / rate:.0f} s")
+    # --steps scales the dynamics model's own step count with it, so the preset's budget is wall x ratio
+    print(f"train_energies: {args.steps} steps in {wall:.1f} s ({1e3 * wall / args.steps:.1f} ms per step, setup "
+          f"included); the preset's {ec.steps} steps{f' (dynamics {ec.dynamics_steps})' if ec.dynamics_steps else ''}: "
+          f"{wall * ec.steps / args.steps:.0f} s")
     es.train()
-    parts = breakdown(es, prior, ec.batch_size, ec.dynamics_batch_size, ec.dynamics_dtype)
+    parts = breakdown(es, prior, ec.batch_size, ec.dynamics_batch_size, ec.dynamics_dtype, ec.dtype)
     print("per step, ms: " + ", ".join(f"{k} {v:.1f}" for k, v in parts.items()))
 
 
