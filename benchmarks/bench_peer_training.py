@@ -1,0 +1,161 @@
+"""Training step of the prior and of the return energy beside CleanDiffuser's, in one process.
+
+    python benchmarks/bench_peer_training.py --peer /path/to/CleanDiffuser            # 1 thread
+    python benchmarks/bench_peer_training.py --peer /path/to/CleanDiffuser --threads 2 --robots HalfCheetah
+
+CleanDiffuser is not on PyPI: ``--peer`` is a checkout of its repository (the folder holding
+``cleandiffuser/``; it needs ``pip install einops``). Its Diffuser pipeline for D4RL MuJoCo is
+rebuilt as it publishes it: ``JannerUNet1d(model_dim=32, emb_dim=32, kernel_size=5)`` with the
+robot's ``dim_mult``, ``DiscreteDiffusionSDE`` (20 steps, x0 prediction, first-action weight 10,
+first state fixed), and the ``CumRewClassifier`` on a ``HalfJannerUNet1d`` of the same widths;
+timed are ``agent.update(x)`` and ``agent.update_classifier(x, R)`` in float32 at its batch of 64.
+Ours at the same widths: one prior training step (loss, AdamW, EMA, as ``train_prior``) and one
+return-energy step (noised segments, MSE, Adam) at batch 64 in float32, at 64 in bfloat16, and at
+the cpu preset's batch in bfloat16. Printed: ms per step and microseconds per segment, and ours
+against the peer's per segment (target <= 0.5x).
+
+The peer's package ``__init__`` of ``nn_condition`` imports its image encoders, which need
+torchvision; this benchmark loads that subpackage with only its base module, which is all the
+Diffuser pipeline uses, so torchvision is not needed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+import time
+import types
+
+import torch
+
+from cedge_agent.config import make_config
+from cedge_agent.data import GaussianNormalizer
+from cedge_agent.diffusion import TrajectoryPrior, _ema_update, prior_loss
+from cedge_agent.energies import EnergySet, return_loss
+
+DIMS = {"HalfCheetah": (17, 6), "Walker2d": (17, 6), "Hopper": (11, 3)}
+TARGET_RATIO = 0.5
+
+
+def import_peer(path: str):
+    """CleanDiffuser's JannerUNet1d, HalfJannerUNet1d, DiscreteDiffusionSDE and CumRewClassifier."""
+    if not os.path.isdir(os.path.join(path, "cleandiffuser")):
+        raise SystemExit(f"--peer {path!r}: no cleandiffuser/ folder there; pass a checkout of "
+                         "github.com/CleanDiffuserTeam/CleanDiffuser")
+    sys.path.insert(0, os.path.abspath(path))
+    importlib.import_module("cleandiffuser")
+    name = "cleandiffuser.nn_condition"
+    pkg = types.ModuleType(name)
+    pkg.__path__ = [os.path.join(os.path.abspath(path), "cleandiffuser", "nn_condition")]
+    sys.modules[name] = pkg
+    base = importlib.import_module(name + ".base_nn_condition")
+    pkg.__dict__.update({k: v for k, v in vars(base).items() if not k.startswith("__")})
+    from cleandiffuser.classifier import CumRewClassifier
+    from cleandiffuser.diffusion import DiscreteDiffusionSDE
+    from cleandiffuser.nn_classifier import HalfJannerUNet1d
+    from cleandiffuser.nn_diffusion import JannerUNet1d
+    return JannerUNet1d, HalfJannerUNet1d, DiscreteDiffusionSDE, CumRewClassifier
+
+
+def timed(fn, reps: int, warmup: int = 3) -> float:
+    """Median ms of ``fn()`` over ``reps`` calls."""
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return sorted(times)[len(times) // 2] * 1e3
+
+
+def peer_steps(peer, robot: str, batch: int, reps: int) -> tuple[float, float]:
+    JannerUNet1d, HalfJannerUNet1d, DiscreteDiffusionSDE, CumRewClassifier = peer
+    od, ad = DIMS[robot]
+    cfg = make_config("cpu", robot)
+    H, mults = cfg.prior.horizon, list(cfg.prior.dim_mults)
+    torch.manual_seed(0)
+    net = JannerUNet1d(od + ad, model_dim=32, emb_dim=32, dim_mult=mults, timestep_emb_type="positional",
+                       attention=False, kernel_size=5)
+    clf_net = HalfJannerUNet1d(H, od + ad, out_dim=1, model_dim=32, emb_dim=32, dim_mult=mults,
+                               timestep_emb_type="positional", kernel_size=3)
+    fix_mask = torch.zeros(H, od + ad)
+    fix_mask[0, :od] = 1.0
+    loss_weight = torch.ones(H, od + ad)
+    loss_weight[0, od:] = 10.0
+    agent = DiscreteDiffusionSDE(net, None, fix_mask=fix_mask, loss_weight=loss_weight,
+                                 classifier=CumRewClassifier(clf_net, device="cpu"), ema_rate=0.9999,
+                                 device="cpu", diffusion_steps=20, predict_noise=False)
+    x, r = torch.randn(batch, H, od + ad), torch.randn(batch, 1)
+    return timed(lambda: agent.update(x), reps), timed(lambda: agent.update_classifier(x, r), reps)
+
+
+def our_steps(robot: str, batch: int, dtype: str, reps: int) -> tuple[float, float]:
+    od, ad = DIMS[robot]
+    cfg = make_config("cpu", robot)
+    pc = cfg.prior
+    torch.manual_seed(0)
+    prior = TrajectoryPrior(pc, od, ad, GaussianNormalizer(torch.zeros(od), torch.ones(od)))
+    ema = TrajectoryPrior(pc, od, ad, prior.normalizer)
+    ema.load_state_dict(prior.state_dict())
+    opt = torch.optim.AdamW(prior.parameters(), lr=pc.lr, weight_decay=pc.weight_decay, betas=pc.betas)
+    # the return energy at the prior's widths (the paper's half U-Net; the cpu preset halves it)
+    import dataclasses
+    es = EnergySet(dataclasses.replace(cfg.energy, return_base_channels=None), prior)
+    es._sched = prior.schedule()
+    ropt = torch.optim.Adam(es.ret.parameters(), lr=1e-3, fused=True)
+    x, y = torch.randn(batch, pc.horizon, od + ad), torch.randn(batch)
+    gen = torch.Generator().manual_seed(0)
+    step_no = [0]
+    autocast = lambda: torch.autocast("cpu", torch.bfloat16, enabled=dtype == "bfloat16")  # noqa: E731
+
+    def prior_step():
+        with autocast():
+            loss = prior_loss(prior, x, gen)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        _ema_update(ema, prior, pc.ema_decay, step_no[0])
+        step_no[0] += 1
+
+    def return_step():
+        with autocast():
+            loss = return_loss(es, prior, x, y, gen)
+        ropt.zero_grad(set_to_none=True)
+        loss.float().backward()
+        ropt.step()
+
+    return timed(prior_step, reps), timed(return_step, reps)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--peer", required=True, help="a CleanDiffuser checkout (the folder holding cleandiffuser/)")
+    ap.add_argument("--robots", nargs="+", default=["HalfCheetah", "Walker2d"], choices=sorted(DIMS))
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--reps", type=int, default=30)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.set_flush_denormal(True)
+    peer = import_peer(args.peer)
+    print(f"threads={args.threads}, load average {os.getloadavg()[0]:.2f}; median of {args.reps} steps; "
+          f"widths 32 x dim_mult, time embedding 32, kernel 5 on both sides")
+    for robot in args.robots:
+        preset_batch = make_config("cpu", robot).prior.batch_size
+        p_prior, p_clf = peer_steps(peer, robot, 64, args.reps)
+        print(f"{robot} (H = {make_config('cpu', robot).prior.horizon}) CleanDiffuser, batch 64, float32: prior "
+              f"{p_prior:.1f} ms ({p_prior / 64 * 1e3:.0f} us/segment), return classifier {p_clf:.1f} ms "
+              f"({p_clf / 64 * 1e3:.0f} us/segment)")
+        for batch, dtype in ((64, "float32"), (64, "bfloat16"), (preset_batch, "bfloat16")):
+            o_prior, o_ret = our_steps(robot, batch, dtype, max(5, args.reps * 64 // batch))
+            rp, rr = (o_prior / batch) / (p_prior / 64), (o_ret / batch) / (p_clf / 64)
+            print(f"  ours, batch {batch}, {dtype}: prior {o_prior:.1f} ms ({o_prior / batch * 1e3:.0f} us/segment, "
+                  f"{rp:.2f}x the peer's), return energy {o_ret:.1f} ms ({o_ret / batch * 1e3:.0f} us/segment, "
+                  f"{rr:.2f}x){'' if min(rp, rr) > TARGET_RATIO else '  <= 0.5x: met for ' + ', '.join(n for n, v in (('prior', rp), ('return', rr)) if v <= TARGET_RATIO)}",
+                  flush=True)
+
+
+if __name__ == "__main__":
+    main()
