@@ -329,8 +329,8 @@ def validation_losses(es: EnergySet, prior: TrajectoryPrior, source: SegmentData
     """The training losses on held-out data, in float32 with a fixed generator, so two training
     recipes can be compared on the same draws: domain (the two classifiers' summed BCE on ``n``
     source + ``n`` target rows), return (standardized MSE on n / 2 + n / 2 noised segments), policy
-    (NLL of ``n`` source actions) and, with a dynamics model, dynamics (standardized next-state MSE of
-    its head in normalized-state units, on ``n`` target transitions; on source ones for a source model)."""
+    (NLL of ``n`` source actions) and, with a dynamics model, dynamics (the next-state MSE of its
+    head in normalized-state units, on ``n`` target transitions; on source ones for a source model)."""
     was_training = es.training
     es.eval()
     gen = torch.Generator(device=source.device)
