@@ -30,9 +30,8 @@ import numpy as np
 import torch
 
 from cedge_agent.config import make_config
-from cedge_agent.data import GaussianNormalizer
+from cedge_agent.data import GaussianNormalizer, SegmentDataset
 from cedge_agent.diffusion import TrajectoryPrior
-from cedge_agent.data import SegmentDataset
 from cedge_agent.energies import EnergySet, train_energies, validation_losses
 from cedge_agent.pipeline import apply_overrides, preset_config
 
@@ -71,7 +70,7 @@ def breakdown(es: EnergySet, prior: TrajectoryPrior, batch: int, dyn_batch: int,
 
     def domain():
         with autocast():
-                z1, z2 = es.domain.logits(x[:, :-1, :od], x[:, :-1, od:], x[:, 1:, :od], k.reshape(-1, 1, 1))
+            z1, z2 = es.domain.logits(x[:, :-1, :od], x[:, :-1, od:], x[:, 1:, :od], k.reshape(-1, 1, 1))
         (z1.float().mean() + z2.float().mean()).backward()
 
     def ret():

@@ -304,6 +304,11 @@ def return_loss(energies: EnergySet, prior: TrajectoryPrior, x0: torch.Tensor, t
     return F.mse_loss(r.net(xk, k.float()), (target - r.ret_mean) / r.ret_std)
 
 
+def return_target_of(config: EnergyConfig):
+    """The return energy's regression target of a SegmentDataset: segment return or return-to-go."""
+    return (lambda d: d.seg_return) if config.return_target == "segment" else (lambda d: d.rtg)
+
+
 def energy_losses(es: EnergySet, prior: TrajectoryPrior, src: SegmentDataset, trg: SegmentDataset, key,
                   batch: int, generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """One batch's domain, return and policy losses (fp32 scalars): ``batch`` source + ``batch``
@@ -335,7 +340,7 @@ def validation_losses(es: EnergySet, prior: TrajectoryPrior, source: SegmentData
     es.eval()
     gen = torch.Generator(device=source.device)
     gen.manual_seed(seed)
-    key = (lambda d: d.seg_return) if es.config.return_target == "segment" else (lambda d: d.rtg)
+    key = return_target_of(es.config)
     l_dom, l_ret, l_pol = energy_losses(es, prior, source, target, key, n, gen)
     out = {"domain": float(l_dom), "return": float(l_ret), "policy": float(l_pol)}
     if es.dynamics is not None:
@@ -396,7 +401,7 @@ def train_energies(
     torch.manual_seed(config.seed + 1)
     es = EnergySet(ec, prior, src.content_hash, trg.content_hash, task).to(device)
     es._sched = prior.schedule()
-    key = (lambda d: d.seg_return) if ec.return_target == "segment" else (lambda d: d.rtg)
+    key = return_target_of(ec)
     all_ret = torch.cat([key(src), key(trg)])
     es.ret.ret_mean.fill_(float(all_ret.mean()))
     es.ret.ret_std.fill_(float(all_ret.std().clamp_min(1e-6)))
@@ -435,7 +440,8 @@ def train_energies(
     fields = ["step", "domain_loss", "return_loss", "policy_nll"] + (["dynamics_mse"] if ec.dynamics else [])
     log = CsvLog(os.path.join(run_dir, "energies_train.csv"), fields, resume_step=start, tag="energies")
     es.train()
-    acc, counts = torch.zeros(4, device=device), torch.zeros(4, device=device)
+    acc = torch.zeros(4, device=device)
+    n_energy = n_dyn = 0  # steps each part trained since the last log row
     bs = ec.batch_size
     bar = tqdm(range(start, n_loop), initial=start, total=n_loop, desc="energies", disable=not progress)
     autocast = torch.autocast(device.type, torch.bfloat16, enabled=ec.dtype == "bfloat16")
@@ -460,20 +466,22 @@ def train_energies(
         loss.backward()
         opt.step()
         acc += torch.stack([l_dom.detach(), l_ret.detach(), l_pol.detach(), l_dyn.detach()])
-        counts += torch.tensor([step < total] * 3 + [es.dynamics is not None and step < dyn_total], device=device)
+        n_energy += step < total
+        n_dyn += es.dynamics is not None and step < dyn_total
         done = step + 1
         if done % ec.log_every == 0 or done == n_loop:
-            v = (acc / counts.clamp_min(1)).tolist()  # host sync only at logging time
-            live = (counts > 0).tolist()
+            counts = [n_energy] * 3 + [n_dyn]
+            v = (acc / torch.tensor(counts, dtype=acc.dtype, device=device).clamp_min(1)).tolist()  # host sync only here
             if not all(math.isfinite(x) for x in v):  # stop before NaN weights reach a checkpoint or the cache
                 raise FloatingPointError(f"energy training: losses (domain, return, policy, dynamics) are {v} by step "
                                          f"{done}; lower cedge.energy.lr (now {ec.lr:g})")
-            text = [f"{x:.6f}" if on else "" for x, on in zip(v, live)]  # a part done training: empty cell
+            text = [f"{x:.6f}" if n else "" for x, n in zip(v, counts)]  # a part done training: empty cell
             row = {"dynamics_mse": text[3]} if ec.dynamics else {}
             log.write(step=done, domain_loss=text[0], return_loss=text[1], policy_nll=text[2], **row)
-            bar.set_postfix(dom=text[0][:5], ret=text[1][:5], pol=text[2][:6], **({"dyn": text[3][:6]} if ec.dynamics else {}))
+            shown = zip(("dom", "ret", "pol", "dyn"), (".3f", ".3f", ".3f", ".4f"), v, counts)
+            bar.set_postfix({k: format(x, fmt) for k, fmt, x, n in shown if n and (k != "dyn" or ec.dynamics)})
             acc.zero_()
-            counts.zero_()
+            n_energy = n_dyn = 0
         if done % ec.ckpt_every == 0 or done == n_loop:
             save_training_state(ckpt_path, {"ident": ident, "step": done, "model": es.state_dict(),
                                             "opt": opt.state_dict(), "gen": gen.get_state()})
