@@ -73,7 +73,7 @@ def resolve_run(args, task: str, method: str, seed: int):
                  for k, v in (("source", args.source_data), ("target", args.target_data)) if v]
     if args.target_quality:
         data_sets.append(f"data.target_quality={args.target_quality}")
-    config = resolve_config(spec, [*data_sets, *args.set], args.config)
+    config = resolve_config(spec, [*data_sets, *args.set], args.config, device=args.device)
     run_dir = args.run_dir if (args.run_dir and not args.quickstart) else spec.default_run_dir(
         args.run_dir or args.runs_root, run_label(spec, config))
     return spec, config, run_dir

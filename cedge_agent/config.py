@@ -18,6 +18,7 @@ import json
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+from cedge_agent.precision import preset_dtype
 from cedge_agent.validation import (
     DTYPE, INTERVAL, SEED, STEPS, boolean, check_fields, int_tuple, integer, number, number_tuple, one_of, optional,
 )
@@ -352,10 +353,13 @@ def robot_of(task: str) -> str:
     return robot
 
 
-def make_config(preset: str = "paper", robot: str = "HalfCheetah", seed: int = 0, **overrides: Any) -> CEDGEConfig:
+def make_config(preset: str = "paper", robot: str = "HalfCheetah", seed: int = 0, device: str = "cpu",
+                **overrides: Any) -> CEDGEConfig:
     """Build the config of a preset for a robot (or a task id such as 'Walker2d-friction-0.5').
 
-    ``overrides`` replace top-level fields (``prior=``, ``energy=``, ``guidance=``).
+    ``device`` is where the run computes: the cpu preset's bfloat16 becomes float32 on hardware
+    that emulates bfloat16 (:mod:`cedge_agent.precision`). ``overrides`` replace top-level fields
+    (``prior=``, ``energy=``, ``guidance=``).
     """
     if preset not in PRESETS:
         raise ValueError(f"preset {preset!r} unknown; expected one of {PRESETS}")
@@ -367,6 +371,7 @@ def make_config(preset: str = "paper", robot: str = "HalfCheetah", seed: int = 0
     # batch size, paid back within a few planner decisions or generation batches
     guidance = GuidanceConfig(compile=preset in ("paper", "cpu"))
     if preset == "cpu":
+        low = preset_dtype(device)  # bfloat16 where native (AMX, AVX-512, GPUs), float32 on AVX2-only CPUs
         # Measured on the loaded 2-core box with torch.set_num_threads(1): 0.105 s per prior step and
         # 0.059 s per energy step (HalfCheetah, batch 64): 8k + 6k steps ~ 20 min in total.
         # Large bfloat16 batches (AMX), warm-up + cosine, Diffuser's first-action weight: the number of
@@ -376,7 +381,7 @@ def make_config(preset: str = "paper", robot: str = "HalfCheetah", seed: int = 0
         big = horizon <= 8
         prior = dataclasses.replace(
             prior, steps=5_000, batch_size=1_024 if big else 256, lr=1e-3 if big else 5e-4, warmup_steps=250,
-            lr_final_ratio=0.05, ema_decay=0.998, action_weight=10.0, dtype="bfloat16", log_every=50,
+            lr_final_ratio=0.05, ema_decay=0.998, action_weight=10.0, dtype=low, log_every=50,
             ckpt_every=500, model_error_every=500,
         )
         # return-to-go target, as Diffuser's value: a 4-step segment return is nearly fixed by the
@@ -391,7 +396,7 @@ def make_config(preset: str = "paper", robot: str = "HalfCheetah", seed: int = 0
         # setting measured whose guided and guided + filtered samples are not less physical than the
         # prior's own; every stronger setting, in every form, fools the domain classifiers and
         # raises the target-dynamics error.
-        guidance = dataclasses.replace(guidance, dtype="bfloat16", guidance_scale=0.1, guidance_clip=0.1)
+        guidance = dataclasses.replace(guidance, dtype=low, guidance_scale=0.1, guidance_clip=0.1)
         # The target dynamics model and its pull (an addition to the paper's three energies): chosen on
         # the dev tasks HalfCheetah-gravity-0.5, HalfCheetah-friction-0.1 and Hopper-gravity-0.5, where
         # alone among the settings measured it makes guided (and filtered) samples more physical than

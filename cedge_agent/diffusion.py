@@ -30,6 +30,7 @@ from cedge_agent.checkpoints import (
 from cedge_agent.config import CEDGEConfig, PriorConfig, prior_config_from_dict
 from cedge_agent.data import GaussianNormalizer, SegmentDataset
 from cedge_agent.nets import TemporalUnet
+from cedge_agent.precision import warn_if_emulated
 
 PRIOR_JSON, PRIOR_TENSORS = "prior.json", "prior.safetensors"
 
@@ -306,6 +307,7 @@ def train_prior(
     prior.train()
     bar = tqdm(range(start, total), initial=start, total=total, desc="prior", disable=not progress)
     run_loss, n_loss = torch.zeros((), device=device), 0
+    warn_if_emulated(pc.dtype, device, "prior training")
     autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=pc.dtype == "bfloat16")
     for step in bar:
         x0, _, _ = source.sample_segments(pc.batch_size, gen)

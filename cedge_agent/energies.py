@@ -48,6 +48,7 @@ from cedge_agent.config import CEDGEConfig, EnergyConfig, energy_dict
 from cedge_agent.data import SegmentDataset
 from cedge_agent.diffusion import TrajectoryPrior, first_state_mask, lr_factor, normalize_ident
 from cedge_agent.nets import GaussianPolicy, HalfUnet, mlp
+from cedge_agent.precision import warn_if_emulated
 
 ENERGY_JSON, ENERGY_TENSORS = "energies.json", "energies.safetensors"
 # the dynamics model's own schedule (with energy.dynamics_lr): warm-up steps, then cosine to this share of the lr
@@ -444,6 +445,9 @@ def train_energies(
     n_energy = n_dyn = 0  # steps each part trained since the last log row
     bs = ec.batch_size
     bar = tqdm(range(start, n_loop), initial=start, total=n_loop, desc="energies", disable=not progress)
+    warn_if_emulated(ec.dtype, device, "energy training")
+    if ec.dynamics:
+        warn_if_emulated(ec.dynamics_dtype, device, "dynamics model training")
     autocast = torch.autocast(device.type, torch.bfloat16, enabled=ec.dtype == "bfloat16")
     zero = torch.zeros((), device=device)
     for step in bar:

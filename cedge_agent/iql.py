@@ -87,17 +87,6 @@ class IQLConfig(LearnerConfig):
         }
 
 
-IQL_PRESETS: dict[str, IQLConfig] = {
-    "paper": IQLConfig(compile=True),
-    # a CPU-sized run: same method, a tenth of the steps, bfloat16 matmuls (AMX; ~1.6x on this CPU,
-    # Q within ~1 % of float32 after 1000 identical updates, see benchmarks/bench_iql.py)
-    "cpu": IQLConfig(max_steps=50_000, eval_every=5_000, checkpoint_every=10_000, matmul_dtype="bfloat16",
-                     compile=True),
-    # seconds: for tests and wiring checks
-    "smoke": IQLConfig(max_steps=200, eval_every=100, eval_episodes=1, log_every=50, checkpoint_every=100),
-}
-
-
 # --------------------------------------------------------------------------------------------------
 # Networks
 # --------------------------------------------------------------------------------------------------

@@ -31,6 +31,7 @@ import torch
 from torch import nn
 
 from cedge_agent.checkpoints import CsvLog
+from cedge_agent.precision import warn_if_emulated
 from cedge_agent.validation import check_fields
 from odrl_envs.atomic import atomic_write, atomic_write_bytes, atomic_write_json
 
@@ -224,6 +225,7 @@ class OfflineLearner:
         self.obs_dim, self.act_dim = int(obs_dim), int(act_dim)
         self.config = config if config is not None else self.CONFIG()  # the algorithm's defaults
         self.device = torch.device(device)
+        warn_if_emulated(getattr(self.config, "matmul_dtype", "float32"), self.device, self.NAME)
         self.obs_mean = np.zeros(obs_dim, np.float32) if obs_mean is None else np.asarray(obs_mean, np.float32)
         self.obs_std = np.ones(obs_dim, np.float32) if obs_std is None else np.asarray(obs_std, np.float32)
         self.action_low = np.broadcast_to(np.asarray(action_low, np.float32), (act_dim,)).copy()

@@ -39,6 +39,7 @@ from cedge_agent.config import (
     ENERGY_LATER_DEFAULTS, CEDGEConfig, GuidanceConfig, diffuser_guidance, make_config, prior_config_from_dict,
 )
 from cedge_agent.iql import IQLConfig
+from cedge_agent.precision import preset_dtype
 from cedge_agent.rewards import RewardConfig
 from cedge_agent.runs import Run, sha256_json
 from cedge_agent.synthetic import SyntheticConfig
@@ -127,8 +128,9 @@ class PipelineConfig:
 # presets and overrides
 
 
-def preset_config(preset: str, task: str, seed: int = 0) -> PipelineConfig:
-    """The resolved config of a preset for a task's robot.
+def preset_config(preset: str, task: str, seed: int = 0, device: str = "cpu") -> PipelineConfig:
+    """The resolved config of a preset for a task's robot, for runs on ``device`` (bfloat16 where it
+    is native there, float32 where it is emulated: :mod:`cedge_agent.precision`).
 
     paper: the paper's hyperparameters (meant for a GPU).
     cpu: about an hour per target on 2 CPU cores.
@@ -138,7 +140,7 @@ def preset_config(preset: str, task: str, seed: int = 0) -> PipelineConfig:
     if preset not in PRESETS:
         raise ValueError(f"preset {preset!r} unknown; expected one of {', '.join(PRESETS)}")
     cedge_preset = {"paper": "paper", "cpu": "cpu", "quickstart": "cpu", "smoke": "smoke"}[preset]
-    cedge = make_config(cedge_preset, robot=task, seed=seed)
+    cedge = make_config(cedge_preset, robot=task, seed=seed, device=device)
     if preset == "paper":
         return PipelineConfig(
             cedge=cedge,
@@ -160,7 +162,7 @@ def preset_config(preset: str, task: str, seed: int = 0) -> PipelineConfig:
             td3bc=TD3BCConfig(max_steps=30_000, seed=seed, **_iql_intervals(30_000, 6)),
             dara=DARAConfig(steps=5_000, ckpt_every=1_000, seed=seed),
             # a tenth of ODRL's budget, its share of VAE pre-training kept (1/5)
-            bosa=BOSAConfig(max_steps=50_000, vae_steps=10_000, matmul_dtype="bfloat16", seed=seed,
+            bosa=BOSAConfig(max_steps=50_000, vae_steps=10_000, matmul_dtype=preset_dtype(device), seed=seed,
                             **_iql_intervals(50_000, 5)),
             mobody=MOBODYConfig(max_steps=50_000, model_steps=10_000, rollout_starts=500, rollout_buffer=50_000,
                                 seed=seed, **_iql_intervals(50_000, 5)),
@@ -394,9 +396,11 @@ def _without_dynamics(config: PipelineConfig) -> PipelineConfig:
     return dataclasses.replace(config, cedge=cedge, synthetic=dataclasses.replace(config.synthetic, first_stage="domain"))
 
 
-def resolve_config(spec: RunSpec, overrides: list[str] | None = None, config_file: str | None = None) -> PipelineConfig:
-    """Preset, then the method's guidance choice, then a config file's values, then the user's overrides."""
-    config = preset_config(spec.preset, spec.task, spec.seed)
+def resolve_config(spec: RunSpec, overrides: list[str] | None = None, config_file: str | None = None,
+                   device: str = "cpu") -> PipelineConfig:
+    """Preset (for ``device``), then the method's guidance choice, then a config file's values, then
+    the user's overrides."""
+    config = preset_config(spec.preset, spec.task, spec.seed, device)
     g = config.cedge.guidance
     if spec.method == "diffuser":
         g = diffuser_guidance(config.cedge.robot, g)

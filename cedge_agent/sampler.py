@@ -32,6 +32,7 @@ import torch
 
 from cedge_agent.config import GuidanceConfig
 from cedge_agent.diffusion import CosineSchedule, TrajectoryPrior
+from cedge_agent.precision import sampling_dtype
 
 EnergyFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # (N, H, C), (1,) level -> (N,)
 DenoiseFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
@@ -78,6 +79,8 @@ class GuidedSampler:
             raise ValueError(f"guidance.dtype must be 'float32' or 'bfloat16', got {self.guidance.dtype!r}")
         self.horizon, self.obs_dim, self.act_dim = int(horizon), int(obs_dim), int(act_dim)
         self.device = torch.device(device)
+        # a planner made where bfloat16 is native samples in float32 where it is emulated (10x slower)
+        self.dtype = sampling_dtype(self.guidance.dtype, self.device)
         self.energies = dict(energies or {})
         self.active = [(w, fn) for w, fn in self.energies.values() if w != 0.0]
         self.steps = schedule.sampling_steps()
@@ -146,7 +149,7 @@ class GuidedSampler:
                    dynamics)
 
     def _autocast(self) -> torch.autocast:
-        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.guidance.dtype == "bfloat16")
+        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.dtype == "bfloat16")
 
     def total_energy(self, x: torch.Tensor, level: torch.Tensor) -> torch.Tensor:
         """sum_i l_i E_i(x, level) over the guidance terms, (N,) float32."""
