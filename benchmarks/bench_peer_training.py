@@ -11,7 +11,8 @@ first state fixed), and the ``CumRewClassifier`` on a ``HalfJannerUNet1d`` of th
 timed are ``agent.update(x)`` and ``agent.update_classifier(x, R)`` in float32 at its batch of 64.
 Ours at the same widths: one prior training step (loss, AdamW, EMA, as ``train_prior``) and one
 return-energy step (noised segments, MSE, Adam) at batch 64 in float32, at 64 in bfloat16, and at
-the cpu preset's batch in bfloat16. Printed: ms per step and microseconds per segment, and ours
+the cpu preset's batch in bfloat16; on a CPU without native bfloat16 (AVX2 only) at 64 and at the
+preset's batch in float32, the dtype the preset picks there. Printed: ms per step and microseconds per segment, and ours
 against the peer's per segment (target <= 0.5x).
 
 The peer's package ``__init__`` of ``nn_condition`` imports its image encoders, which need
@@ -34,6 +35,7 @@ from cedge_agent.config import make_config
 from cedge_agent.data import GaussianNormalizer
 from cedge_agent.diffusion import TrajectoryPrior, _ema_update, prior_loss
 from cedge_agent.energies import EnergySet, return_loss
+from cedge_agent.precision import native_bfloat16, preset_dtype
 
 DIMS = {"HalfCheetah": (17, 6), "Walker2d": (17, 6), "Hopper": (11, 3)}
 TARGET_RATIO = 0.5
@@ -140,7 +142,8 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)
     peer = import_peer(args.peer)
-    print(f"threads={args.threads}, load average {os.getloadavg()[0]:.2f}; median of {args.reps} steps; "
+    print(f"threads={args.threads}, load average {os.getloadavg()[0]:.2f}, native bfloat16: "
+          f"{native_bfloat16('cpu')}; median of {args.reps} steps; "
           f"widths 32 x dim_mult, time embedding 32, kernel 5 on both sides")
     for robot in args.robots:
         preset_batch = make_config("cpu", robot).prior.batch_size
@@ -148,7 +151,11 @@ def main() -> None:
         print(f"{robot} (H = {make_config('cpu', robot).prior.horizon}) CleanDiffuser, batch 64, float32: prior "
               f"{p_prior:.1f} ms ({p_prior / 64 * 1e3:.0f} us/segment), return classifier {p_clf:.1f} ms "
               f"({p_clf / 64 * 1e3:.0f} us/segment)")
-        for batch, dtype in ((64, "float32"), (64, "bfloat16"), (preset_batch, "bfloat16")):
+        # bfloat16 only where it is native (precision.preset_dtype): emulated, it is 10-20x slower
+        fast = preset_dtype("cpu")
+        cases = [(64, "float32"), (64, "bfloat16"), (preset_batch, "bfloat16")] if fast == "bfloat16" else \
+            [(64, "float32"), (preset_batch, "float32")]
+        for batch, dtype in cases:
             o_prior, o_ret = our_steps(robot, batch, dtype, max(5, args.reps * 64 // batch))
             rp, rr = (o_prior / batch) / (p_prior / 64), (o_ret / batch) / (p_clf / 64)
             print(f"  ours, batch {batch}, {dtype}: prior {o_prior:.1f} ms ({o_prior / batch * 1e3:.0f} us/segment, "
