@@ -42,9 +42,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="config values over the preset (any subset; --print-config writes a full one); --set applies on top")
     p.add_argument("--set", nargs="*", default=[], metavar="SECTION.FIELD=VALUE", help="config overrides")
     p.add_argument("--no-eval", action="store_true", help="stop after training (evaluate later with evaluate.py)")
-    p.add_argument("--threads", type=cli_int(1, 512), default=1,
+    p.add_argument("--threads", type=cli_int(1, 512), default=None,
                    help="torch CPU threads (default 1: these small networks ran several times slower with 2 "
-                        "threads on a 2-core machine that had other work)")
+                        "threads on a 2-core machine that had other work; --quickstart: every core)")
     p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
     p.add_argument("--quickstart", action="store_true",
                    help="the main job: HalfCheetah-gravity-0.5, CEDGE-Planner and CEDGE-Policy, quickstart preset")
@@ -79,7 +79,7 @@ def resolve_run(args, task: str, method: str, seed: int):
     return spec, config, run_dir
 
 
-def run_one(args, method: str) -> dict:
+def run_one(args, method: str, until: str | None = None) -> dict:
     from cedge_agent.pipeline import Pipeline
 
     spec, config, run_dir = resolve_run(args, args.task, method, args.seed)
@@ -88,8 +88,49 @@ def run_one(args, method: str) -> dict:
         return {}
     pipeline = Pipeline(spec, config, run_dir, args.prior_cache, device=args.device)
     print(f"== {pipeline.label} on {spec.task} (preset {spec.preset}, seed {spec.seed}) -> {pipeline.run.dir}")
-    record = pipeline.execute(evaluate=not args.no_eval, until=args.until)
+    record = pipeline.execute(evaluate=not args.no_eval, until=until or args.until)
     return {**record, "run_dir": pipeline.run.dir}
+
+
+def run_quickstart(args) -> list[dict]:
+    """The main job on every core: the prior trains on all of them; then CEDGE-Policy's stages run in
+    a second process beside the planner's energies and evaluation, one core each (on one core, in turn).
+
+    The second process waits for the energies on the prior cache's lock, then reuses them.
+    """
+    import subprocess
+
+    import torch
+
+    cores = args.threads or max(1, os.cpu_count() or 1)
+    torch.set_num_threads(cores)
+    run_one(args, "cedge-planner", until="prior")
+    if cores < 2:
+        return [run_one(args, method) for method in ("cedge-planner", "cedge-policy")]
+    torch.set_num_threads(cores - cores // 2)
+    spec, _, policy_dir = resolve_run(args, args.task, "cedge-policy", args.seed)
+    child_args = argparse.Namespace(**{**vars(args), "threads": cores // 2})
+    os.makedirs(os.path.dirname(os.path.abspath(policy_dir)), exist_ok=True)
+    log_path = os.path.abspath(policy_dir) + ".log"
+    print(f"== cedge-policy runs beside the planner in a second process ({cores // 2} of {cores} cores); "
+          f"its output: {log_path}")
+    with open(log_path, "w") as log:
+        child = subprocess.Popen([sys.executable, os.path.abspath(__file__), *grid_argv(child_args, spec, policy_dir)],
+                                 stdout=log, stderr=subprocess.STDOUT)
+        try:
+            planner = run_one(args, "cedge-planner")
+        except BaseException:
+            child.terminate()
+            child.wait()
+            raise
+        rc = child.wait()
+    if rc != 0:
+        with open(log_path) as f:
+            tail = f.read()[-2000:]
+        raise OSError(f"cedge-policy failed (exit code {rc}); its output is in {log_path}, ending:\n{tail}")
+    from cedge_agent.runs import read_record
+
+    return [planner, {**read_record(policy_dir), "run_dir": os.path.abspath(policy_dir)}]
 
 
 def grid_argv(args, spec, run_dir: str) -> tuple[str, ...]:
@@ -164,11 +205,12 @@ def main(argv=None) -> int:
 
         die_with_parent(int(os.environ.pop(DIE_WITH_PARENT)))
     args = build_parser().parse_args(argv)
-    if args.threads:
-        import torch
+    import torch
 
+    if not args.quickstart or args.print_config or args.until:  # the full quickstart sizes its own threads per stage
+        args.threads = args.threads or 1
         torch.set_num_threads(args.threads)
-        torch.set_flush_denormal(True)  # weight decay leaves many weights denormal; on CPU they cost ~10x per matmul
+    torch.set_flush_denormal(True)  # weight decay leaves many weights denormal; on CPU they cost ~10x per matmul
     if args.tasks or args.methods or args.seeds:
         try:
             code = run_grid_cli(args)
@@ -191,8 +233,11 @@ def main(argv=None) -> int:
     started = time.time()
     records = []
     try:
-        for method in methods:
-            records.append(run_one(args, method))
+        if args.quickstart and not args.print_config and not args.until:
+            records = run_quickstart(args)
+        else:
+            for method in methods:
+                records.append(run_one(args, method))
     except (ValueError, KeyError, OSError, FloatingPointError) as exc:  # OSError: busy run, unwritable, disk full
         msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
         print(f"train.py: error: {msg}", file=sys.stderr)

@@ -73,7 +73,13 @@ def timed(fn, reps: int, warmup: int = 3) -> float:
     return sorted(times)[len(times) // 2] * 1e3
 
 
-def peer_steps(peer, robot: str, batch: int, reps: int) -> tuple[float, float]:
+# CleanDiffuser's D4RL MuJoCo inference settings (configs/diffuser/mujoco): guidance weight per robot,
+# temperature 0.5, 64 candidates, 20 DDPM steps with the EMA model
+PEER_W_CG = {"HalfCheetah": 0.0001, "Hopper": 0.0001, "Walker2d": 0.007}
+
+
+def peer_agent(peer, robot: str):
+    """CleanDiffuser's Diffuser agent (random weights) for the robot's horizon and widths."""
     JannerUNet1d, HalfJannerUNet1d, DiscreteDiffusionSDE, CumRewClassifier = peer
     od, ad = DIMS[robot]
     cfg = make_config("cpu", robot)
@@ -90,8 +96,32 @@ def peer_steps(peer, robot: str, batch: int, reps: int) -> tuple[float, float]:
     agent = DiscreteDiffusionSDE(net, None, fix_mask=fix_mask, loss_weight=loss_weight,
                                  classifier=CumRewClassifier(clf_net, device="cpu"), ema_rate=0.9999,
                                  device="cpu", diffusion_steps=20, predict_noise=False)
+    return agent, H, od, ad
+
+
+def peer_steps(peer, robot: str, batch: int, reps: int) -> tuple[float, float]:
+    agent, H, od, ad = peer_agent(peer, robot)
     x, r = torch.randn(batch, H, od + ad), torch.randn(batch, 1)
     return timed(lambda: agent.update(x), reps), timed(lambda: agent.update_classifier(x, r), reps)
+
+
+def peer_decision_ms(peer, robot: str, n_envs: int, reps: int, candidates: int = 64) -> float:
+    """Median ms of one planning decision of CleanDiffuser's Diffuser pipeline for ``n_envs`` envs:
+    ``agent.sample`` of candidates x envs plans (20 DDPM steps, classifier guidance at the robot's
+    w_cg, temperature 0.5, EMA model) and the pick of each env's best plan by the returned log_p,
+    as its ``diffuser_d4rl_mujoco`` inference loop does."""
+    agent, H, od, ad = peer_agent(peer, robot)
+    agent.eval()
+    prior = torch.zeros(n_envs, H, od + ad)
+    prior[:, 0, :od] = torch.randn(n_envs, od)
+
+    def decide():
+        traj, log = agent.sample(prior.repeat(candidates, 1, 1), solver="ddpm", n_samples=candidates * n_envs,
+                                 sample_steps=20, use_ema=True, w_cg=PEER_W_CG[robot], temperature=0.5)
+        idx = log["log_p"].view(candidates, n_envs, -1).sum(-1).argmax(0)
+        return traj.view(candidates, n_envs, H, -1)[idx, torch.arange(n_envs), 0, od:].clip(-1.0, 1.0).numpy()
+
+    return timed(decide, reps, warmup=2)
 
 
 def our_steps(robot: str, batch: int, dtype: str, reps: int) -> tuple[float, float]:

@@ -4,6 +4,7 @@ how it holds up beside another busy process.
     python benchmarks/bench_sampler.py --threads 2                      # H=4 and H=32, 1/10 envs, bf16 compiled
     python benchmarks/bench_sampler.py --threads 2 --robots HalfCheetah --breakdown --load
     python benchmarks/bench_sampler.py --dtypes float32 bfloat16 --modes eager compiled
+    python benchmarks/bench_sampler.py --peer /path/to/CleanDiffuser      # the peer's figure beside ours
 
 Networks are the paper-size architectures with random weights (timing does not depend on the
 weights); every decision is 64 candidates x 20 denoising steps with all three energies guiding.
@@ -13,7 +14,10 @@ Columns: env-decisions/s against the target (5x CleanDiffuser's figure on this C
 batch), in the energy gradients (guided minus unguided), in host overhead (the profiler's wall
 time outside every kernel: Python, dynamo's guards, dispatch), the env stepping of one vector step
 of the robot's MuJoCo world, and the achieved fraction of this CPU's measured matmul throughput;
-with ``--load`` the throughput beside one busy process, and its ratio to the idle figure.
+with ``--load`` the throughput beside one busy process, and its ratio to the idle figure; with
+``--peer`` CleanDiffuser's Diffuser decision (64 candidates x 20 DDPM steps, classifier-guided) timed
+in the same process at the same threads, and ours against 5x it. The default dtype is the cpu
+preset's for this CPU (bfloat16 where it is native, float32 where it is emulated).
 Figures depend on the machine's load: say so when quoting them.
 """
 
@@ -21,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import statistics
 import subprocess
 import sys
@@ -36,6 +41,7 @@ from cedge_agent.config import GuidanceConfig, make_config
 from cedge_agent.data import GaussianNormalizer
 from cedge_agent.diffusion import TrajectoryPrior
 from cedge_agent.energies import EnergySet
+from cedge_agent.precision import native_bfloat16, preset_dtype
 
 DIMS = {"HalfCheetah": (17, 6), "Walker2d": (17, 6), "Hopper": (11, 3)}
 ENV_IDS = {r: f"{r}-source" for r in DIMS}
@@ -124,7 +130,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--robots", nargs="+", default=["HalfCheetah", "Walker2d"], choices=sorted(DIMS))
     ap.add_argument("--envs", nargs="+", type=int, default=[1, 10])
-    ap.add_argument("--dtypes", nargs="+", default=["bfloat16"])
+    ap.add_argument("--dtypes", nargs="+", default=[preset_dtype("cpu")])
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--preset", default="paper", help="architecture preset (paper; cpu has a narrower return net)")
@@ -132,11 +138,19 @@ def main() -> None:
                     help="compiled: GuidanceConfig(compile=True); compilation is timed separately (first decision)")
     ap.add_argument("--breakdown", action="store_true", help="denoiser / energy gradients / host / env stepping")
     ap.add_argument("--load", action="store_true", help="also measure beside one busy process")
+    ap.add_argument("--peer", default=None, help="a CleanDiffuser checkout: time its Diffuser decision beside ours")
     args = ap.parse_args()
+    peer = None
+    if args.peer:
+        sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+        import bench_peer_training
+
+        peer = bench_peer_training.import_peer(args.peer)
+    peer_rate: dict[tuple[str, int], float] = {}
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)  # saved weights hold denormal floats: measured as train.py and evaluate.py run
     peak = {"float32": matmul_gflops(torch.float32), "bfloat16": matmul_gflops(torch.bfloat16)}
-    print(f"preset={args.preset} threads={args.threads}; measured 1024^3 matmul: float32 {peak['float32']:.1f} GFLOP/s, "
+    print(f"preset={args.preset} threads={args.threads} native bfloat16={native_bfloat16('cpu')}; measured 1024^3 matmul: float32 {peak['float32']:.1f} GFLOP/s, "
           f"bfloat16 {peak['bfloat16']:.1f} GFLOP/s")
     head = (f"{'robot':12s} {'H':>3s} {'envs':>4s} {'dtype':9s} {'mode':>8s} {'latency_s':>9s} {'env-dec/s':>9s} "
             f"{'target':>6s} {'% of matmul':>11s} {'compile_s':>9s}")
@@ -144,6 +158,8 @@ def main() -> None:
         head += f" {'denoiser':>8s} {'energies':>8s} {'host':>6s} {'env step':>8s}"
     if args.load:
         head += f" {'loaded dec/s':>12s} {'loaded/idle':>11s}"
+    if peer:
+        head += f" {'peer dec/s':>10s} {'vs 5x peer':>10s}"
     print(head)
     for robot, dtype, mode in [(r, d, m) for r in args.robots for d in args.dtypes for m in args.modes]:
         compiled = mode == "compiled"
@@ -172,6 +188,12 @@ def main() -> None:
                     busy.kill()
                     busy.wait()
                 line += f" {n_env / lat_l:12.2f} {lat / lat_l:11.2f}"
+            if peer:
+                if (robot, n_env) not in peer_rate:
+                    ms = bench_peer_training.peer_decision_ms(peer, robot, n_env, max(2, args.reps // 2))
+                    peer_rate[robot, n_env] = n_env / (ms / 1e3)
+                pr = peer_rate[robot, n_env]
+                line += f" {pr:10.2f} {(n_env / lat) / (5 * pr):9.2f}x"
             print(line, flush=True)
 
 

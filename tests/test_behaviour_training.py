@@ -170,5 +170,10 @@ def test_a_warm_start_begins_from_the_given_weights_and_refuses_other_ones(tmp_p
     record = train_behaviour(config, str(tmp_path / "run"), export_dir=str(tmp_path / "export"), init_dir=shipped)
     # the warm start's own weights are evaluated first; in the band, they stop the run at once
     assert record["timesteps"] == 0 and record["total_timesteps"] == shipped_info["timesteps"]
-    assert record["eval_returns"][0] == pytest.approx(shipped_info["eval_returns"][0], rel=1e-4)
+    # (against the shipped policy's own first episode here: exact replay of the recorded one holds on
+    # its instruction set only, tests/test_shipped_policies.py)
+    shipped_model, _ = load_behaviour_policy("Hopper")
+    first = rollout_returns(shipped_model, shipped_info["env_id"], episodes=1, seed=10_000 + config.seed,
+                            deterministic=config.eval_actions == "deterministic")[0]
+    assert record["eval_returns"][0] == pytest.approx(first, rel=1e-9)
     assert record["warm_start"] == shipped_info  # the chain of policies travels with the export

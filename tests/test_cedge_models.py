@@ -122,20 +122,21 @@ def test_unet_channels_compound_and_shapes_hold():
 BF16_TOL = 0.1  # max |a_bf16 - a_fp32| over first actions; mean |tau_bf16 - tau_fp32| < BF16_TOL / 2
 
 
-def test_bfloat16_samples_match_float32_within_tolerance(trained, monkeypatch):
+# the cpu preset samples in bfloat16 through the compiled step (where bfloat16 is native): hold that
+# one to the tolerance too (slow: a compilation takes minutes on a 2-core AVX2 CPU)
+@pytest.mark.parametrize("compiled", [False, pytest.param(True, marks=pytest.mark.slow)])
+def test_bfloat16_samples_match_float32_within_tolerance(trained, monkeypatch, compiled):
     monkeypatch.setenv("CEDGE_NATIVE_BF16", "1")  # bfloat16 even where it is emulated: its numerics are the subject
     prior, es = trained["prior"], trained["energies"]
     first = prior.normalizer.normalize(torch.as_tensor(trained["src"]["observations"][:64]))
     outs = {}
-    # the cpu preset samples in bfloat16 through the compiled step: hold that one to the tolerance too
-    for dt, compiled in (("float32", False), ("bfloat16", False), ("bfloat16", True)):
-        s = GuidedSampler.from_models(prior, es, GuidanceConfig(dtype=dt, compile=compiled))
+    for dt, comp in (("float32", False), ("bfloat16", compiled)):
+        s = GuidedSampler.from_models(prior, es, GuidanceConfig(dtype=dt, compile=comp))
         assert s.dtype == dt
-        outs[dt, compiled] = s.sample(first_obs=first, generator=torch.Generator().manual_seed(0)).trajectories
-    for compiled in (False, True):
-        diff = (outs["bfloat16", compiled] - outs["float32", False]).abs()
-        assert diff[:, 0, 17:].max() < BF16_TOL, (compiled, diff[:, 0, 17:].max())
-        assert diff.mean() < BF16_TOL / 2, (compiled, diff.mean())
+        outs[dt] = s.sample(first_obs=first, generator=torch.Generator().manual_seed(0)).trajectories
+    diff = (outs["bfloat16"] - outs["float32"]).abs()
+    assert diff[:, 0, 17:].max() < BF16_TOL, (compiled, diff[:, 0, 17:].max())
+    assert diff.mean() < BF16_TOL / 2, (compiled, diff.mean())
 
 
 @pytest.mark.parametrize("length,channels", [(1, 16), (2, 32), (5, 16)])

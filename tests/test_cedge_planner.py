@@ -127,6 +127,7 @@ def test_receding_horizon_executes_the_plan_then_replans(planner, tmp_path):
         CEDGEPlanner(p.prior, p.energies, p.guidance, p.action_space, replan_every=5)
 
 
+@pytest.mark.slow  # compilations: minutes on a 2-core AVX2 CPU (`pytest -m slow`)
 def test_compiled_sampler_draws_the_eager_samples(planner):
     """GuidanceConfig(compile=True) changes speed, not the samples: same seed, same trajectories."""
     import copy
@@ -178,6 +179,7 @@ def test_graph_batch_reuses_graphs_of_at_most_twice_the_rows():
     assert graph_batch(3, {10, 5}) == 5 and graph_batch(12, {10, 5}) == 12 and graph_batch(1, {2}) == 1
 
 
+@pytest.mark.slow  # compilations: minutes on a 2-core AVX2 CPU (`pytest -m slow`)
 def test_compiled_planner_pads_a_shrunk_batch_onto_its_graph(planner):
     """After 3 envs, 2 envs run on the 3-row graph: their plans are the eager plans of [o0, o1, o0]."""
     import dataclasses

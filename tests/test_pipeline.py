@@ -72,6 +72,26 @@ def test_every_method_trains_every_stage_and_evaluates(workspace, method):
         assert "source_target" in record["stages"]["prior"]["outputs"]["dir"]
 
 
+def test_quickstart_runs_the_policy_beside_the_planner_on_shared_energies(workspace, capsys):
+    runs, cache = workspace / "qs-runs", workspace / "qs-priors"
+    argv = ["--quickstart", "--preset", "smoke", "--threads", "2", "--runs-root", str(runs), "--prior-cache", str(cache)]
+    assert train_cli.main(argv) == 0
+    out = capsys.readouterr().out
+    planner_dir, policy_dir = (runs / TASK / f"{m}-smoke-seed0" for m in ("cedge-planner", "cedge-policy"))
+    assert f"its output: {policy_dir}.log" in out
+    records = []
+    for d in (planner_dir, policy_dir):
+        with open(d / "run.json") as f:
+            records.append(json.load(f))
+        assert all(s["status"] == "done" for s in records[-1]["stages"].values())
+        assert f"{records[-1]['label']:<16} {TASK}: normalized score" in out
+    assert records[1]["stages"]["prior"]["reused"] is True  # trained once, before the second process started
+    energies = [r["stages"]["energies"] for r in records]
+    assert sorted(e["reused"] for e in energies) == [False, True]  # one process trained them, the other waited
+    assert energies[0]["outputs"]["dir"] == energies[1]["outputs"]["dir"]
+    assert "[synthetic] done" in (policy_dir.parent / f"{policy_dir.name}.log").read_text()
+
+
 def test_rerun_skips_completed_stages(workspace, capsys):
     run_dir, first = _train(workspace, "iql", run_name="iql-rerun")
     capsys.readouterr()
