@@ -169,10 +169,17 @@ def preset_config(preset: str, task: str, seed: int = 0, device: str = "cpu") ->
             eval=EvalConfig(episodes=10, n_envs=5, planner_episodes=5),
         )
     if preset == "quickstart":
+        # Sized to <= 15 minutes on 2 cores. Where bfloat16 is native (AMX): 1,500 prior and energy
+        # steps, replanning every 2 steps. On an AVX2-only CPU, float32 steps cost ~2x (prior 0.36 s
+        # per step at 1,024 segments on 2 threads; a planner decision 0.7 s beside the policy's
+        # process): 1,000 steps each and replanning every 3 steps (measured there: 1,500 / every 2
+        # took 18.5 minutes with the installs).
+        native = preset_dtype(device) == "bfloat16"
+        steps = 1_500 if native else 1_000
         cedge = dataclasses.replace(
             cedge,
-            prior=dataclasses.replace(cedge.prior, steps=1_500, log_every=50, ckpt_every=500),
-            energy=dataclasses.replace(cedge.energy, steps=1_500, log_every=50, ckpt_every=500),
+            prior=dataclasses.replace(cedge.prior, steps=steps, log_every=50, ckpt_every=500),
+            energy=dataclasses.replace(cedge.energy, steps=steps, log_every=50, ckpt_every=500),
             # float32: at 16 candidates the sampler is bound by per-op overhead, where bf16 casts cost more
             # eager: at this budget a compilation (~1 min) costs more than it saves
             guidance=dataclasses.replace(cedge.guidance, n_candidates=16, dtype="float32", compile=False),
@@ -192,7 +199,7 @@ def preset_config(preset: str, task: str, seed: int = 0, device: str = "cpu") ->
             mobody=MOBODYConfig(max_steps=6_000, model_steps=1_000, rollout_starts=256, rollout_buffer=20_000,
                                 seed=seed, **_iql_intervals(6_000)),
             eval=EvalConfig(episodes=2, n_envs=2, planner_episodes=1),
-            planner_replan_every=2,
+            planner_replan_every=2 if native else 3,
         ))
     # smoke
     return PipelineConfig(

@@ -68,3 +68,12 @@ def test_the_hardware_check_without_override_matches_onednn(monkeypatch):
     monkeypatch.delenv(precision.ENV_OVERRIDE, raising=False)
     assert precision.native_bfloat16("cpu") is bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
     assert precision.preset_dtype("cpu") == ("bfloat16" if precision.native_bfloat16("cpu") else "float32")
+
+
+def test_the_quickstart_budget_follows_the_precision(native):
+    from cedge_agent.pipeline import preset_config
+
+    qs = preset_config("quickstart", "HalfCheetah-gravity-0.5")
+    want = (1_500, 1_500, 2) if native else (1_000, 1_000, 3)
+    assert (qs.cedge.prior.steps, qs.cedge.energy.steps, qs.planner_replan_every) == want
+    assert qs.cedge.prior.dtype == ("bfloat16" if native else "float32")
