@@ -83,6 +83,7 @@ if ISA != RECORDED_ISA:
                           "Ant": "data score 88.7 on AVX2 (85.0 on AVX-512), above D4RL's 80.3 by 8.4"})
 
 
+@pytest.mark.slow  # 50,000 transitions per robot: 15-33 s each on a 2-core AVX2 CPU (`pytest -m slow`)
 @pytest.mark.parametrize("robot", [pytest.param(r, marks=pytest.mark.xfail(strict=True, reason=_OUTSIDE_D4RL[r]))
                                    if r in _OUTSIDE_D4RL else r for r in ROBOTS])
 def test_shipped_policy_source_data_score_like_d4rl_medium(robot):
