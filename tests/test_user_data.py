@@ -99,7 +99,9 @@ def test_target_qualities_random_medium_expert_on_small_budgets(tmp_path, monkey
     assert json.loads(capsys.readouterr().out)["data"]["target_quality"] == "random"
 
 
-@pytest.mark.parametrize("task", ["HalfCheetah-gravity-0.5", "Walker2d-friction-2.0", "Ant-friction-0.5"])
+# Walker2d and Ant in the slow suite (14-22 s each on a 2-core AVX2 CPU); Hopper: the test above
+@pytest.mark.parametrize("task", ["HalfCheetah-gravity-0.5", pytest.param("Walker2d-friction-2.0", marks=pytest.mark.slow),
+                                  pytest.param("Ant-friction-0.5", marks=pytest.mark.slow)])
 def test_every_robot_collects_all_three_target_qualities(task, tmp_path, monkeypatch):
     # The three qualities on one task of each other robot (Hopper: the test above), recorded in the
     # metadata with how they were made; uniform actions score below the medium policy (in a mild
