@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import os
 
@@ -43,12 +44,42 @@ def test_shipped_policy_record_matches_weights_and_log(robot):
     assert float(row["eval_normalized_score"]) == pytest.approx(info["eval_normalized_score"])
 
 
-# The shipped policies' evaluations were recorded on an AVX-512 CPU (AMX). A MuJoCo episode is
-# chaotic: torch's AVX2 kernels round the policy's matmuls differently, and after a few hundred
-# steps that is another episode (measured on an AVX2-only EPYC: HalfCheetah 4,659 against the
-# recorded 4,693, Walker2d 2,174 against 4,524). Exact replay is a property of one instruction set.
-RECORDED_ISA = "AVX512"
+# The shipped policies' evaluations were recorded on an Intel AVX-512 CPU (AMX). A MuJoCo episode is
+# chaotic: where torch's kernels round the policy's matmuls differently, after a few hundred steps
+# it is another episode. That is a property of the kernels torch picks, which follow the CPU's
+# vendor as well as its instruction set: an AVX2-only AMD EPYC and an AVX-512 AMD EPYC measured the
+# same episodes (HalfCheetah 4,658.6 against the recorded 4,692.6, Walker2d 2,174.0 against 4,523.7).
+# Each family of rounding is told apart by a fingerprint (a policy's deterministic actions on 32
+# fixed observations, one at a time as in an episode, hashed), and held to its own recorded returns.
 ISA = torch.backends.cpu.get_cpu_capability()
+
+
+def _cpu_vendor() -> str:
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            return next((line.split(":", 1)[1].strip() for line in f if line.startswith("vendor_id")), "")
+    except OSError:
+        return ""
+
+
+def _fingerprint(model) -> str:
+    obs = np.random.default_rng(0).standard_normal((32, model.observation_space.shape[0])).astype(np.float32)
+    actions = np.stack([model.predict(o, deterministic=True)[0] for o in obs])
+    return hashlib.sha256(np.ascontiguousarray(actions).tobytes()).hexdigest()[:16]
+
+
+# AMD EPYC (AVX2 and AVX-512): fingerprint, first evaluation episode's return (seed 10,000)
+AMD_REPLAYS = {"HalfCheetah": ("0915acd6899903d4", 4658.633724056135), "Hopper": ("7a902de26025c344", 2872.7941840767066),
+               "Walker2d": ("499adc7b4f47bd28", 2173.9596114679607), "Ant": ("c4e0785e0c5609ff", 4226.984004304688)}
+AMD_HALFCHEETAH_EVAL_MEAN = 4711.836054867572  # its 5 recorded evaluation seeds' mean return there
+RECORDED = _cpu_vendor() == "GenuineIntel" and ISA == "AVX512"
+
+
+def _family(robot: str, model) -> str:
+    """'recorded' (the recording's kernels), 'amd' (the AMD family above) or 'other'."""
+    if _fingerprint(model) == AMD_REPLAYS[robot][0]:
+        return "amd"
+    return "recorded" if RECORDED else "other"
 
 
 @pytest.mark.parametrize("robot", ROBOTS)
@@ -66,8 +97,11 @@ def test_shipped_policy_reproduces_its_first_recorded_evaluation(robot):
                                      deterministic=config.eval_actions == "deterministic")[0])
 
     ret = first_episode()
-    if ISA == RECORDED_ISA:
+    family = _family(robot, model)
+    if family == "recorded":
         assert ret == pytest.approx(info["eval_returns"][0], rel=1e-4)
+    elif family == "amd":
+        assert ret == pytest.approx(AMD_REPLAYS[robot][1], rel=1e-9)
     else:
         assert first_episode() == ret
 
@@ -76,11 +110,11 @@ def test_shipped_policy_reproduces_its_first_recorded_evaluation(robot):
 # Hopper's data score 54.7 (55.4), above D4RL's 44.3 + 8. Strict: the mark must go when a
 # policy that meets the band ships.
 _OUTSIDE_D4RL = {"Hopper": "data score 54.7, above D4RL's 44.3 by more than 8"}
-if ISA != RECORDED_ISA:
-    # The same policies' 50,000 transitions collected on an AVX2-only CPU: another sample of their
-    # data (see RECORDED_ISA), which lands just past the band's top (62.1 + 8, 80.3 + 8).
-    _OUTSIDE_D4RL.update({"Walker2d": "data score 70.3 on AVX2 (64.2 on AVX-512), above D4RL's 62.1 by 8.2",
-                          "Ant": "data score 88.7 on AVX2 (85.0 on AVX-512), above D4RL's 80.3 by 8.4"})
+if not RECORDED:
+    # The same policies' 50,000 transitions collected with other kernels (AMD EPYC, see above): another
+    # sample of their data, which lands just past the band's top (62.1 + 8, 80.3 + 8).
+    _OUTSIDE_D4RL.update({"Walker2d": "data score 70.3 on AMD EPYC (64.2 on Intel AVX-512), above D4RL's 62.1 by 8.2",
+                          "Ant": "data score 88.7 on AMD EPYC (85.0 on Intel AVX-512), above D4RL's 80.3 by 8.4"})
 
 
 @pytest.mark.slow  # 50,000 transitions per robot: 15-33 s each on a 2-core AVX2 CPU (`pytest -m slow`)
@@ -95,13 +129,17 @@ def test_shipped_policy_source_data_score_like_d4rl_medium(robot):
 
 def test_policy_table_row_remeasures_the_recorded_mean_action_score():
     # HalfCheetah's policy was selected by its mean-action score over these very seeds: the table
-    # command must measure the same episodes again (on the recording's instruction set; elsewhere
-    # the mean of those seeds' episodes here), and format them as the README shows.
+    # command must measure the same episodes again (with the recording's kernels; with the AMD
+    # family's, their mean there; elsewhere the mean of those seeds' episodes here), and format them
+    # as the README shows.
     info = _info("HalfCheetah")
     row = B.policy_table_row("HalfCheetah", data_transitions=2_000)
     assert row["selected_by"] == "deterministic" and row["timesteps"] == info["timesteps"]
-    if ISA == RECORDED_ISA:
+    family = _family("HalfCheetah", B.load_behaviour_policy("HalfCheetah")[0])
+    if family == "recorded":
         expected = float(np.mean(info["eval_returns"]))
+    elif family == "amd":
+        expected = AMD_HALFCHEETAH_EVAL_MEAN
     else:
         model, _ = B.load_behaviour_policy("HalfCheetah")
         expected = float(rollout_returns(model, info["env_id"], 5, seed=10_000 + B.config_from_json(info["config"]).seed).mean())
