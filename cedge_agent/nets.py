@@ -69,13 +69,41 @@ class _MatrixCache:
         return m
 
 
-class TemporalConv(_MatrixCache, nn.Conv1d):
-    """'Same'-padded, stride-1 Conv1d on (B, L, C) tensors, computed as one matmul over the taps.
+# rows x length x input channels from which torch's float32 CPU convolution beats the matmul form
+# (benchmarks/bench_conv.py, AVX-512 and AVX2 CPUs: Walker2d's levels 1.2-2.6x faster at 64-640 rows;
+# below it, HalfCheetah's 64 candidates at L = 4, the matmul form is faster)
+NATIVE_CONV_MIN_WORK = 16_384
 
-    Taps that can only ever see zero padding (kernel wider than 2L - 1) are dropped, which is
-    exact and saves most of the work at the deep, short levels (H = 4 -> L = 2, 1). The weight
-    keeps the nn.Conv1d layout (C_out, C_in, K). Under autocast the input is cast BEFORE the
-    im2col copies (half the bytes); the numerics are those of autocast's own cast.
+
+def conv_path(x: torch.Tensor, c_in: int, kernel: int) -> str:
+    """Which kernel :class:`TemporalConv` runs on ``x`` (B, L, C_in): "im2col" or "conv1d".
+
+    torch's convolution where it is measured faster: on CPU in float32, when no tap is dropped
+    (L > kernel // 2) and the input is large enough. bfloat16 on CPU (the matmul form is as fast or
+    faster there: oneDNN's bfloat16 convolution is not), float64 and GPUs (not measured) keep the
+    matmul form, as does every 1x1 convolution (a plain matmul).
+    """
+    b, length = x.shape[0], x.shape[1]
+    if (x.device.type == "cpu" and _compute_dtype(x) == torch.float32 and kernel > 1
+            and length > kernel // 2 and b * length * c_in >= NATIVE_CONV_MIN_WORK):
+        return "conv1d"
+    return "im2col"
+
+
+class TemporalConv(_MatrixCache, nn.Conv1d):
+    """'Same'-padded, stride-1 Conv1d on (B, L, C) tensors.
+
+    Two kernels give the same convolution (to rounding); :func:`conv_path` picks one from the
+    device, the compute dtype and the shape, never from timings, so a run's numerics do not
+    depend on the machine's load:
+
+    - ``im2col``: one matmul over the taps. Taps that can only ever see zero padding (kernel wider
+      than 2L - 1) are dropped, which is exact and saves most of the work at the deep, short levels
+      (H = 4 -> L = 2, 1). Under autocast the input is cast BEFORE the im2col copies (half the
+      bytes); the numerics are those of autocast's own cast.
+    - ``conv1d``: torch's convolution on the transposed view, faster where L is long.
+
+    The weight keeps the nn.Conv1d layout (C_out, C_in, K).
     """
 
     def __init__(self, c_in: int, c_out: int, kernel: int) -> None:
@@ -85,6 +113,11 @@ class TemporalConv(_MatrixCache, nn.Conv1d):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """(B, L, C_in) -> (B, L, C_out)."""
+        if conv_path(x, self.in_channels, self.kernel_size[0]) == "conv1d":
+            return self.native(x)
+        return self.im2col(x)
+
+    def im2col(self, x: torch.Tensor) -> torch.Tensor:
         length = x.shape[1]
         c = self.kernel_size[0] // 2
         r = min(c, length - 1)
@@ -96,6 +129,10 @@ class TemporalConv(_MatrixCache, nn.Conv1d):
         xp = F.pad(x, (0, 0, r, r))
         cols = torch.cat([xp[:, j : j + length] for j in range(2 * r + 1)], dim=-1)
         return F.linear(cols, w, self.bias)
+
+    def native(self, x: torch.Tensor) -> torch.Tensor:
+        # the (B, L, C) layout the U-Net's norms and matmuls read: the copy back is part of the cost
+        return F.conv1d(x.transpose(1, 2), self.weight, self.bias, padding=self.padding).transpose(1, 2).contiguous()
 
 
 class TemporalDown(_MatrixCache, nn.Conv1d):

@@ -13,7 +13,7 @@ from cedge_agent.config import GuidanceConfig, make_config
 from cedge_agent.data import GaussianNormalizer, SegmentDataset
 from cedge_agent.diffusion import TrajectoryPrior, prior_loss, train_prior
 from cedge_agent.energies import DomainEnergy, EnergySet, train_energies
-from cedge_agent.nets import TemporalConv, TemporalDown, TemporalUp, TemporalUnet
+from cedge_agent.nets import TemporalConv, TemporalDown, TemporalUp, TemporalUnet, conv_path
 from cedge_agent.sampler import GuidedSampler
 from test_cedge_helpers import one_thread, rollout_dataset, smoke_models, toy_dynamics_dataset
 
@@ -104,6 +104,29 @@ def test_matmul_convolutions_equal_torch_convolutions(length):
     torch.testing.assert_close(c(x), F.conv1d(xt, c.weight, c.bias, padding=2).transpose(1, 2))
     torch.testing.assert_close(d(x), F.conv1d(xt, d.weight, d.bias, stride=2, padding=1).transpose(1, 2))
     torch.testing.assert_close(u(x), F.conv_transpose1d(xt, u.weight, u.bias, stride=2, padding=1).transpose(1, 2))
+
+
+def test_temporal_conv_takes_torchs_kernel_where_measured_faster_with_the_same_result():
+    conv = TemporalConv(32, 48, 5)
+    big, small = torch.randn(64, 32, 32, requires_grad=True), torch.randn(4, 32, 32)
+    assert conv_path(big, 32, 5) == "conv1d"  # float32 on CPU, long L, enough work
+    assert conv_path(small, 32, 5) == "im2col"  # too little work
+    assert conv_path(torch.randn(640, 2, 32), 32, 5) == "im2col"  # L = 2: the matmul form drops taps
+    assert conv_path(big.double(), 32, 5) == "im2col"
+    assert conv_path(torch.randn(640, 32, 32), 32, 1) == "im2col"  # 1x1: a plain matmul
+    with torch.autocast("cpu", torch.bfloat16):
+        assert conv_path(big, 32, 5) == "im2col"
+    # both kernels compute the same convolution, forward and backward
+    y = conv(big)
+    ref = F.conv1d(big.detach().transpose(1, 2), conv.weight, conv.bias, padding=2).transpose(1, 2)
+    torch.testing.assert_close(y, ref)
+    torch.testing.assert_close(y, conv.im2col(big), rtol=1e-5, atol=1e-5)
+    g = torch.randn_like(y)
+    gx_native, gw_native = torch.autograd.grad(y, (big, conv.weight), g)
+    gx_ours, gw_ours = torch.autograd.grad(conv.im2col(big), (big, conv.weight), g)
+    torch.testing.assert_close(gx_native, gx_ours, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(gw_native, gw_ours, rtol=1e-4, atol=1e-3)
+    assert y.is_contiguous() and y.shape == (64, 32, 48)
 
 
 def test_unet_channels_compound_and_shapes_hold():
