@@ -70,8 +70,9 @@ class _MatrixCache:
 
 
 # rows x length x input channels from which torch's float32 CPU convolution beats the matmul form
-# (benchmarks/bench_conv.py, AVX-512 and AVX2 CPUs: Walker2d's levels 1.2-2.6x faster at 64-640 rows;
-# below it, HalfCheetah's 64 candidates at L = 4, the matmul form is faster)
+# (benchmarks/bench_conv.py on an AVX-512 CPU: Walker2d's levels 1.4-2.6x faster at 64-640 rows; below
+# it, HalfCheetah's 64 candidates at L = 4, the matmul form is faster; single layers on an AVX2 CPU
+# agree: 64 x 32 x 64 -> 32 took 4.7 against 7.1 ms)
 NATIVE_CONV_MIN_WORK = 16_384
 
 
