@@ -14,23 +14,17 @@ each path, the path ``TemporalConv`` takes (``conv_path``), and whether it is th
 from __future__ import annotations
 
 import argparse
-import time
+import os
+import sys
 
 import torch
-import torch.nn.functional as F
 
 from cedge_agent.nets import TemporalConv, conv_path
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from bench_energies import ms  # noqa: E402  (the benchmarks' timing helper: 3 warm-ups, mean of reps)
+
 LEVELS = {"HalfCheetah": [(4, 32), (2, 128), (1, 256)], "Walker2d": [(32, 32), (16, 64), (8, 128), (4, 256)]}
-
-
-def _time(fn, reps: int) -> float:
-    for _ in range(3):
-        fn()
-    t = time.perf_counter()
-    for _ in range(reps):
-        fn()
-    return (time.perf_counter() - t) / reps * 1e3
 
 
 def _paths(conv: TemporalConv, x: torch.Tensor, backward: bool):
@@ -72,7 +66,7 @@ def main() -> None:
                         conv.requires_grad_(backward)
                         ours, native = _paths(conv, x, backward)
                         with torch.set_grad_enabled(backward), torch.autocast("cpu", dtype, enabled=dtype != torch.float32):
-                            t_ours, t_native = _time(ours, args.reps), _time(native, args.reps)
+                            t_ours, t_native = ms(ours, args.reps), ms(native, args.reps)
                             taken = conv_path(x, c, 5)
                         best = (taken == "im2col") == (t_ours <= t_native)
                         n_ok += best

@@ -118,6 +118,8 @@ def test_temporal_conv_takes_torchs_kernel_where_measured_faster_with_the_same_r
         assert conv_path(big, 32, 5) == "im2col"
     # both kernels compute the same convolution, forward and backward
     y = conv(big)
+    assert torch.equal(y, conv.native(big)) and not torch.equal(y, conv.im2col(big))  # forward took conv1d
+    assert torch.equal(conv(small), conv.im2col(small))
     ref = F.conv1d(big.detach().transpose(1, 2), conv.weight, conv.bias, padding=2).transpose(1, 2)
     torch.testing.assert_close(y, ref)
     torch.testing.assert_close(y, conv.im2col(big), rtol=1e-5, atol=1e-5)

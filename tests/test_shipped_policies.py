@@ -135,13 +135,13 @@ def test_policy_table_row_remeasures_the_recorded_mean_action_score():
     info = _info("HalfCheetah")
     row = B.policy_table_row("HalfCheetah", data_transitions=2_000)
     assert row["selected_by"] == "deterministic" and row["timesteps"] == info["timesteps"]
-    family = _family("HalfCheetah", B.load_behaviour_policy("HalfCheetah")[0])
+    model, _ = B.load_behaviour_policy("HalfCheetah")
+    family = _family("HalfCheetah", model)
     if family == "recorded":
         expected = float(np.mean(info["eval_returns"]))
     elif family == "amd":
         expected = AMD_HALFCHEETAH_EVAL_MEAN
     else:
-        model, _ = B.load_behaviour_policy("HalfCheetah")
         expected = float(rollout_returns(model, info["env_id"], 5, seed=10_000 + B.config_from_json(info["config"]).seed).mean())
     assert row["deterministic_return"] == pytest.approx(expected, rel=1e-9)
     assert row["deterministic_score"] == pytest.approx(float(normalized_score(info["env_id"], expected)), rel=1e-9)
