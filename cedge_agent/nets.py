@@ -69,6 +69,14 @@ class _MatrixCache:
         return m
 
 
+def _linear_blc(x: torch.Tensor, w: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    """F.linear on (B, L, K) as ONE (B L, K) matmul. A 3-D input's input gradient under
+    torch.compile can otherwise become a batched matmul over B copies of the weight (the
+    Walker2d return energy at L = 4: a 42 MB copy per guided step, 640 x 256 x 128)."""
+    b, length = x.shape[0], x.shape[1]
+    return F.linear(x.reshape(b * length, x.shape[2]), w, bias).view(b, length, w.shape[0])
+
+
 # rows x length x input channels from which torch's float32 CPU convolution beats the matmul form
 # (benchmarks/bench_conv.py on an AVX-512 CPU: Walker2d's levels 1.4-2.6x faster at 64-640 rows; below
 # it, HalfCheetah's 64 candidates at L = 4, the matmul form is faster; single layers on an AVX2 CPU
@@ -126,10 +134,10 @@ class TemporalConv(_MatrixCache, nn.Conv1d):
         x = x.to(dt)
         w = self._matrix(r, dt, lambda w: w[:, :, c - r : c + r + 1].permute(0, 2, 1).reshape(w.shape[0], -1))
         if r == 0:
-            return F.linear(x, w, self.bias)
+            return _linear_blc(x, w, self.bias)
         xp = F.pad(x, (0, 0, r, r))
         cols = torch.cat([xp[:, j : j + length] for j in range(2 * r + 1)], dim=-1)
-        return F.linear(cols, w, self.bias)
+        return _linear_blc(cols, w, self.bias)
 
     def native(self, x: torch.Tensor) -> torch.Tensor:
         # the (B, L, C) layout the U-Net's norms and matmuls read: the copy back is part of the cost
@@ -148,7 +156,7 @@ class TemporalDown(_MatrixCache, nn.Conv1d):
         xp = F.pad(x.to(dt), (0, 0, 1, 1))
         cols = torch.cat([xp[:, j : j + 2 * (l_out - 1) + 1 : 2] for j in range(3)], dim=-1)
         w = self._matrix("down", dt, lambda w: w.permute(0, 2, 1).reshape(w.shape[0], -1))
-        return F.linear(cols, w, self.bias)
+        return _linear_blc(cols, w, self.bias)
 
 
 class TemporalUp(_MatrixCache, nn.ConvTranspose1d):
@@ -167,8 +175,8 @@ class TemporalUp(_MatrixCache, nn.ConvTranspose1d):
         prev, cur, nxt = xp[:, :length], xp[:, 1 : length + 1], xp[:, 2:]
         w_even = self._matrix("even", dt, lambda w: torch.cat([w[:, :, 1].T, w[:, :, 3].T], 1))
         w_odd = self._matrix("odd", dt, lambda w: torch.cat([w[:, :, 2].T, w[:, :, 0].T], 1))
-        even = F.linear(torch.cat([cur, prev], -1), w_even, self.bias)
-        odd = F.linear(torch.cat([cur, nxt], -1), w_odd, self.bias)
+        even = _linear_blc(torch.cat([cur, prev], -1), w_even, self.bias)
+        odd = _linear_blc(torch.cat([cur, nxt], -1), w_odd, self.bias)
         return torch.stack([even, odd], dim=2).reshape(b, 2 * length, self.out_channels)
 
 
@@ -185,18 +193,21 @@ def _group_mean(t: torch.Tensor, groups: int) -> torch.Tensor:
 
 
 def _mish_and_grad(y: torch.Tensor, need_grad: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """Mish(y) = y tanh(log1p(exp(y))) and, if ``need_grad``, dMish/dy = t + y sigmoid(y) (1 - t^2).
+    """Mish(y) = y tanh(softplus(y)) and, if ``need_grad``, dMish/dy, with ONE exp per entry.
 
-    Written with vectorized kernels only (exp, log1p, tanh, sigmoid): aten::mish and
-    aten::mish_backward are scalar loops on CPU, ~5x and ~15x slower. exp overflowing to inf for
-    y > 88 is harmless: log1p(inf) = inf and tanh(inf) = 1.
+    With p = 1 + e^y, tanh(log p) = 1 - 2 r where r = 1 / (p^2 + 1), and d tanh(log p) / dy =
+    4 p (p - 1) r^2. The exp, log1p and tanh of the direct form (and a sigmoid for the gradient)
+    cost more on CPU (measured on an AVX-512 CPU, 1 thread, 640 x 32 x 32: forward 3.1 -> 1.1 ms,
+    with the gradient 9.2 -> 8.6 ms; at 64 x 32 x 32 0.30 -> 0.12 and 0.37 -> 0.18 ms). y is clamped at 20 inside the exp (r underflows to 0 there, so t = 1 and the
+    derivative's term vanishes, as in the limit); aten::mish is a scalar loop on CPU.
     """
-    t = torch.exp(y).log1p_().tanh_()
-    out = y * t
+    p = y.clamp_max(20.0).exp_().add_(1.0)
+    r = (p * p).add_(1.0).reciprocal_()
     if not need_grad:
-        return out, None
-    sg = torch.sigmoid(y)
-    return out, torch.addcmul(sg, sg, t.square(), value=-1.0).mul_(y).add_(t)
+        return r.mul_(-2.0).add_(1.0).mul_(y), None
+    t = r.mul(-2.0).add_(1.0)
+    out = y * t
+    return out, p.sub(1.0).mul_(p).mul_(r).mul_(r).mul_(4.0).mul_(y).add_(t)
 
 
 class _GroupNormMishFn(torch.autograd.Function):

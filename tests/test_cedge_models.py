@@ -193,6 +193,39 @@ def test_fast_mish_equals_torch_mish_without_overflow():
     torch.testing.assert_close(y, F.mish(x), rtol=1e-5, atol=2e-6)
 
 
+def test_one_exp_mish_and_its_derivative_match_the_float64_closed_form():
+    # the fused norm's Mish (one exp per entry) against y tanh(softplus(y)) and its autograd
+    # derivative in float64, across the range where exp overflows; the input is left untouched
+    from cedge_agent.nets import _mish_and_grad
+    y = torch.cat([torch.linspace(-100.0, 100.0, 40001), torch.tensor([-1e4, -88.5, 0.0, 20.0, 88.8, 1e4])])
+    y_copy = y.clone()
+    out_only, none = _mish_and_grad(y, need_grad=False)
+    out, grad = _mish_and_grad(y, need_grad=True)
+    assert none is None and torch.equal(y, y_copy)
+    yd = y.double().requires_grad_(True)
+    ref = yd * torch.tanh(F.softplus(yd))
+    (ref_grad,) = torch.autograd.grad(ref.sum(), yd)
+    for o in (out_only, out):
+        assert torch.isfinite(o).all()
+        torch.testing.assert_close(o.double(), ref.detach(), rtol=1e-5, atol=2e-6)
+    assert torch.isfinite(grad).all()
+    torch.testing.assert_close(grad.double(), ref_grad, rtol=1e-5, atol=2e-6)
+
+
+def test_temporal_linear_is_one_flat_matmul_equal_to_f_linear():
+    # (B, L, K) inputs, contiguous or not, give F.linear's values; the 1x1 convolution's input
+    # gradient under torch.func.grad equals the eager one
+    from cedge_agent.nets import _linear_blc
+    torch.manual_seed(0)
+    w, b = torch.randn(7, 5), torch.randn(7)
+    x = torch.randn(4, 5, 6).transpose(1, 2)  # (4, 6, 5), not contiguous
+    torch.testing.assert_close(_linear_blc(x, w, b), F.linear(x, w, b))
+    conv = TemporalConv(5, 7, 1).requires_grad_(False)
+    eager = torch.func.grad(lambda t: conv(t).pow(2).sum())(x)
+    ref = 2 * F.linear(F.linear(x, conv.weight[:, :, 0], conv.bias), conv.weight[:, :, 0].T)
+    torch.testing.assert_close(eager, ref)
+
+
 def test_conv_matrix_cache_follows_weight_updates():
     # frozen weights reuse a cached matmul matrix; an in-place update or load_state_dict must be seen
     conv = TemporalConv(6, 7, 5).requires_grad_(False)
