@@ -123,7 +123,9 @@ class CEDGEPlanner:
         real = out.trajectories[: b * c]  # env-major rows: the padding comes last
         traj = real.view(b, c, self.prior.horizon, -1)
         if self.energies is not None:
-            e_ret = self.sampler.evaluate_energies(real, 0)["return"].view(b, c)
+            # the return energy alone ranks: the others run over every transition of every candidate
+            # (the domain classifiers, the policy, a dynamics model's 512-wide MLP) for nothing
+            e_ret = self.sampler.evaluate_energies(real, 0, names=("return",))["return"].view(b, c)
             best = e_ret.argmin(dim=1)
         else:
             best = torch.zeros(b, dtype=torch.long, device=self.device)

@@ -254,11 +254,15 @@ class GuidedSampler:
             return self._step(*args)
 
     @torch.no_grad()
-    def evaluate_energies(self, x: torch.Tensor, k: int = 0) -> dict[str, torch.Tensor]:
-        """Every available energy at level k on x (N, H, C): name -> (N,) float32."""
+    def evaluate_energies(self, x: torch.Tensor, k: int = 0, names: tuple[str, ...] | None = None) -> dict[str, torch.Tensor]:
+        """The available energies at level k on x (N, H, C), all or only ``names``: name -> (N,) float32."""
+        unknown = set(names or ()) - set(self.energies)
+        if unknown:
+            raise ValueError(f"no energy named {sorted(unknown)}; this sampler has {sorted(self.energies)}")
         level = self._levels.get(k, torch.full((1,), float(k), device=x.device))
         with self._autocast():
-            return {name: fn(x, level).float() for name, (_, fn) in self.energies.items()}
+            return {name: fn(x, level).float() for name, (_, fn) in self.energies.items()
+                    if names is None or name in names}
 
     @torch.no_grad()
     def sample(self, n: int | None = None, first_obs: torch.Tensor | None = None,

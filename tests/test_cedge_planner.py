@@ -48,6 +48,18 @@ def test_chosen_candidate_is_the_lowest_return_energy(planner):
     torch.testing.assert_close(act, best[:, 0, 17:].clamp(-1, 1))
 
 
+def test_evaluate_energies_by_name_equals_the_full_evaluation_and_refuses_unknown_names(planner):
+    p, _, src = planner
+    x = p.sampler.sample(first_obs=p.prior.normalizer.normalize(torch.as_tensor(src["observations"][:3])),
+                         generator=torch.Generator().manual_seed(0)).trajectories
+    full = p.sampler.evaluate_energies(x, 0)
+    only = p.sampler.evaluate_energies(x, 0, names=("return",))
+    assert set(full) >= {"domain", "return", "policy"} and list(only) == ["return"]
+    torch.testing.assert_close(only["return"], full["return"])
+    with pytest.raises(ValueError, match=r"no energy named \['value'\]"):
+        p.sampler.evaluate_energies(x, 0, names=("value",))
+
+
 def test_seed_reproducibility_and_deterministic_flag(planner):
     p, _, src = planner
     obs = src["observations"][:2]
