@@ -179,7 +179,10 @@ def preset_config(preset: str, task: str, seed: int = 0, device: str = "cpu") ->
         cedge = dataclasses.replace(
             cedge,
             prior=dataclasses.replace(cedge.prior, steps=steps, log_every=50, ckpt_every=500),
-            energy=dataclasses.replace(cedge.energy, steps=steps, log_every=50, ckpt_every=500),
+            # the plain recipe at this budget (the cpu preset's large batches would cost 8x the rows)
+            energy=dataclasses.replace(cedge.energy, steps=steps, batch_size=64, lr=1e-3, warmup_steps=None,
+                                       lr_final_ratio=1.0, dtype="float32", dynamics_steps=None,
+                                       dynamics_lr=None, dynamics_dtype="float32", log_every=50, ckpt_every=500),
             # float32: at 16 candidates the sampler is bound by per-op overhead, where bf16 casts cost more
             # eager: at this budget a compilation (~1 min) costs more than it saves
             guidance=dataclasses.replace(cedge.guidance, n_candidates=16, dtype="float32", compile=False),
@@ -322,7 +325,9 @@ def _replace_path(obj: Any, parts: list[str], value: str, full: str) -> Any:
         if dataclasses.is_dataclass(current):
             raise ValueError(f"override {full!r} names a section; name one of its fields ({full}.<field>=...)")
         try:
-            new = _coerce(value, names[head].type, current)
+            # the real type, not the annotation's string (configs use postponed annotations), so
+            # "none" is accepted for an optional field that holds a value now
+            new = _coerce(value, typing.get_type_hints(type(obj)).get(head, names[head].type), current)
         except (ValueError, TypeError) as exc:
             raise ValueError(f"override {full!r}: cannot use {value!r} for {head} (now {current!r}): {exc}") from None
         return _replace_checked(obj, head, new, full)

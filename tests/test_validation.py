@@ -56,6 +56,17 @@ def test_bad_settings_are_refused_naming_the_field(override, field):
         apply_overrides(config, [override])
 
 
+def test_none_overrides_an_optional_field_that_holds_a_value_and_not_a_required_one():
+    # cpu preset, HalfCheetah: energy.warmup_steps and dynamics_steps hold numbers; "none" turns
+    # them off (the plain recipe); a required int refuses it
+    config = resolve_config(RunSpec(task="HalfCheetah-gravity-0.5", method="cedge-policy", preset="cpu"))
+    assert config.cedge.energy.warmup_steps is not None and config.cedge.energy.dynamics_steps is not None
+    out = apply_overrides(config, ["cedge.energy.warmup_steps=none", "cedge.energy.dynamics_steps=null"])
+    assert out.cedge.energy.warmup_steps is None and out.cedge.energy.dynamics_steps is None
+    with pytest.raises(ValueError, match=r"override 'cedge.energy.steps'.*cannot use 'none'"):
+        apply_overrides(config, ["cedge.energy.steps=none"])
+
+
 @pytest.mark.parametrize("section, values", [
     ("iql", {"hidden_dim": 32.5}), ("iql", {"batch_size": True}), ("iql", {"compile": "no"}),
     ("td3bc", {"max_steps": 1.5}), ("bosa", {"hidden_dim": "256"}), ("mobody", {"policy_freq": 1.5}),
