@@ -387,15 +387,10 @@ def make_config(preset: str = "paper", robot: str = "HalfCheetah", seed: int = 0
         # return-to-go target, as Diffuser's value: a 4-step segment return is nearly fixed by the
         # first state, so ranking candidates of one state by it does nothing
         energy = dataclasses.replace(energy, steps=6_000, lr=1e-3, log_every=50, ckpt_every=1_000, return_target="rtg")
-        if big:
-            # H = 4: 8x the rows per step for an eighth of the steps, bfloat16, warm-up + cosine, and the
-            # dynamics model its own 3,000 steps of 256 at lr 3e-3. Measured on HalfCheetah-gravity-0.5
-            # (benchmarks/bench_energies.py --validate, docs/RESULTS.md): 4.2x faster than 6,000 x 64 with
-            # every held-out loss lower, and the CEDGE-Policy trained on its synthetic data as good. H = 32
-            # keeps 6,000 x 64: large batches gained 2.4x there, with worse policy and dynamics losses.
-            energy = dataclasses.replace(energy, batch_size=512, steps=750, lr=3e-3, warmup_steps=50,
-                                         lr_final_ratio=0.05, dtype=low, dynamics_batch_size=256,
-                                         dynamics_steps=3_000, dynamics_lr=3e-3, dynamics_dtype=low)
+        # Kept at 6,000 x 64 in float32. Measured and not adopted (docs/RESULTS.md, stop 29): 750 x 512 in
+        # bfloat16 with the dynamics model at 3,000 x 256, lr 3e-3, trains 4.7x faster on HalfCheetah with
+        # every held-out loss lower, but the CEDGE-Policy trained on its synthetic data flipped the
+        # cheetah in 12 of 40 episodes on one of three seeds (37.5 against 51.8).
         # Half-width return network (16/64/128 for H=4). Measured on the loaded 2-core box, 1 thread:
         # its gradient at 640 samples drops 70 -> 32 ms (fp32), 49 -> 32 ms (bf16); it ranks the 64
         # candidates and guides, the prior (full width) still generates. The paper preset keeps 32.

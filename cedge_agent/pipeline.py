@@ -179,10 +179,7 @@ def preset_config(preset: str, task: str, seed: int = 0, device: str = "cpu") ->
         cedge = dataclasses.replace(
             cedge,
             prior=dataclasses.replace(cedge.prior, steps=steps, log_every=50, ckpt_every=500),
-            # the plain recipe at this budget (the cpu preset's large batches would cost 8x the rows)
-            energy=dataclasses.replace(cedge.energy, steps=steps, batch_size=64, lr=1e-3, warmup_steps=None,
-                                       lr_final_ratio=1.0, dtype="float32", dynamics_steps=None,
-                                       dynamics_lr=None, dynamics_dtype="float32", log_every=50, ckpt_every=500),
+            energy=dataclasses.replace(cedge.energy, steps=steps, log_every=50, ckpt_every=500),
             # float32: at 16 candidates the sampler is bound by per-op overhead, where bf16 casts cost more
             # eager: at this budget a compilation (~1 min) costs more than it saves
             guidance=dataclasses.replace(cedge.guidance, n_candidates=16, dtype="float32", compile=False),

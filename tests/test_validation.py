@@ -57,12 +57,13 @@ def test_bad_settings_are_refused_naming_the_field(override, field):
 
 
 def test_none_overrides_an_optional_field_that_holds_a_value_and_not_a_required_one():
-    # cpu preset, HalfCheetah: energy.warmup_steps and dynamics_steps hold numbers; "none" turns
-    # them off (the plain recipe); a required int refuses it
+    # cpu preset: guidance_clip holds 0.1 and an overridden warmup_steps a number; "none" turns
+    # them off; a required int refuses it
     config = resolve_config(RunSpec(task="HalfCheetah-gravity-0.5", method="cedge-policy", preset="cpu"))
-    assert config.cedge.energy.warmup_steps is not None and config.cedge.energy.dynamics_steps is not None
-    out = apply_overrides(config, ["cedge.energy.warmup_steps=none", "cedge.energy.dynamics_steps=null"])
-    assert out.cedge.energy.warmup_steps is None and out.cedge.energy.dynamics_steps is None
+    config = apply_overrides(config, ["cedge.energy.warmup_steps=50"])
+    assert config.cedge.guidance.guidance_clip == 0.1 and config.cedge.energy.warmup_steps == 50
+    out = apply_overrides(config, ["cedge.guidance.guidance_clip=none", "cedge.energy.warmup_steps=null"])
+    assert out.cedge.guidance.guidance_clip is None and out.cedge.energy.warmup_steps is None
     with pytest.raises(ValueError, match=r"override 'cedge.energy.steps'.*cannot use 'none'"):
         apply_overrides(config, ["cedge.energy.steps=none"])
 
