@@ -198,8 +198,9 @@ def _mish_and_grad(y: torch.Tensor, need_grad: bool) -> tuple[torch.Tensor, torc
     With p = 1 + e^y, tanh(log p) = 1 - 2 r where r = 1 / (p^2 + 1), and d tanh(log p) / dy =
     4 p (p - 1) r^2. The exp, log1p and tanh of the direct form (and a sigmoid for the gradient)
     cost more on CPU (measured on an AVX-512 CPU, 1 thread, 640 x 32 x 32: forward 3.1 -> 1.1 ms,
-    with the gradient 9.2 -> 8.6 ms; at 64 x 32 x 32 0.30 -> 0.12 and 0.37 -> 0.18 ms). y is clamped at 20 inside the exp (r underflows to 0 there, so t = 1 and the
-    derivative's term vanishes, as in the limit); aten::mish is a scalar loop on CPU.
+    with the gradient 9.2 -> 8.6 ms; at 64 x 32 x 32 0.30 -> 0.12 and 0.37 -> 0.18 ms). y is
+    clamped at 20 inside the exp (r underflows to 0 there, so t = 1 and the derivative's term
+    vanishes, as in the limit); aten::mish is a scalar loop on CPU.
     """
     p = y.clamp_max(20.0).exp_().add_(1.0)
     r = (p * p).add_(1.0).reciprocal_()
