@@ -214,7 +214,7 @@ def test_one_exp_mish_and_its_derivative_match_the_float64_closed_form():
 
 def test_temporal_linear_is_one_flat_matmul_equal_to_f_linear():
     # (B, L, K) inputs, contiguous or not, give F.linear's values; the 1x1 convolution's input
-    # gradient under torch.func.grad equals the eager one
+    # gradient under torch.func.grad (the guidance's path) equals its closed form 2 W^T (W x + b)
     from cedge_agent.nets import _linear_blc
     torch.manual_seed(0)
     w, b = torch.randn(7, 5), torch.randn(7)
