@@ -3,6 +3,7 @@
 
     python evaluate.py --run runs/HalfCheetah-gravity-0.5/cedge-policy_dyn-cpu-seed0
     python evaluate.py --model policy.zip --task HalfCheetah-gravity-0.5 --episodes 10 --seeds 0 1 2
+    python evaluate.py --model RUN/planner --task Walker2d-gravity-0.5 --episodes 5 --seeds 0 --processes 2
     python evaluate.py report runs/            # markdown table + plot of every evaluated run
 
 A model is any Stable-Baselines3 zip (SAC, TD3, DDPG, PPO, A2C) or a CEDGE planner directory.
@@ -26,6 +27,9 @@ def _evaluate(args) -> int:
 
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)  # trained weights hold denormal floats (weight decay); on CPU they cost ~2-10x per matmul
+    from cedge_agent.memory import keep_freed_memory
+
+    keep_freed_memory()  # freed tensors' memory is reused, not faulted in again (cedge_agent.memory)
     from odrl_envs.evaluation import evaluate
 
     device = check_device(args.device)
@@ -54,7 +58,7 @@ def _evaluate(args) -> int:
         out_dir = args.out or os.path.join(os.path.dirname(os.path.abspath(args.model)), "eval")
     if os.path.exists(out_dir) and not os.path.isdir(out_dir):
         raise ValueError(f"--out {out_dir} is a file; results go to a directory (results.json, results.csv)")
-    agent = load_agent(model_path, device=device)
+    agent = load_agent(model_path, device=device, processes=args.processes)
     check_agent_fits(agent, task, cross_task=args.cross_task)
     # a read-only run (a shared or committed one, results going to --out) is evaluated without its lock
     lockable = run_dir is not None and os.access(run_dir, os.W_OK)
@@ -62,7 +66,11 @@ def _evaluate(args) -> int:
         result = evaluate(agent, task, episodes=args.episodes, seeds=args.seeds, n_envs=args.n_envs,
                           deterministic=not args.stochastic)
         result.extra = {"label": label, "agent": model_path}
+        if args.processes > 1:
+            result.extra["processes"] = args.processes  # actions match one process's to rounding only
         json_path, csv_path = result.save(out_dir)
+    if hasattr(agent, "close"):
+        agent.close()  # a planner's worker processes
     for seed, scores in zip(result.seeds, result.normalized_scores):
         print(f"seed {seed}: normalized score {sum(scores) / len(scores):.1f} over {len(scores)} episodes")
     print(f"{result.task}: {result.mean_score:.1f} ± {result.std_score:.1f} (std over seeds); wrote {json_path} and {csv_path}")
@@ -102,6 +110,8 @@ def main(argv=None) -> int:
         p.add_argument("--stochastic", action="store_true", help="sample actions instead of deterministic ones")
         p.add_argument("--device", default="cpu")
         p.add_argument("--threads", type=cli_int(1, 512), default=1, help="torch CPU threads")
+        p.add_argument("--processes", type=cli_int(1, 512), default=1,
+                       help="CEDGE planners on CPU: split each decision over this many 1-thread processes")
         p.add_argument("--out", default=None, help="results directory (default RUN/eval or next to the model)")
         args = p.parse_args(argv)
         handler = _evaluate

@@ -211,6 +211,9 @@ def main(argv=None) -> int:
         args.threads = args.threads or 1
         torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)  # weight decay leaves many weights denormal; on CPU they cost ~10x per matmul
+    from cedge_agent.memory import keep_freed_memory
+
+    keep_freed_memory()  # freed tensors' memory is reused, not faulted in again (cedge_agent.memory)
     if args.tasks or args.methods or args.seeds:
         try:
             code = run_grid_cli(args)

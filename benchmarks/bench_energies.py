@@ -33,6 +33,7 @@ from cedge_agent.config import make_config
 from cedge_agent.data import GaussianNormalizer, SegmentDataset
 from cedge_agent.diffusion import TrajectoryPrior
 from cedge_agent.energies import EnergySet, train_energies, validation_losses
+from cedge_agent.memory import keep_freed_memory
 from cedge_agent.pipeline import apply_overrides, preset_config
 
 DIMS = {"HalfCheetah": (17, 6), "Walker2d": (17, 6), "Hopper": (11, 3)}
@@ -167,6 +168,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)
+    keep_freed_memory()  # as train.py and evaluate.py run (cedge_agent.memory)
     if args.validate:
         validate(args)
         return

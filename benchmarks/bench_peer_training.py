@@ -33,6 +33,7 @@ import torch
 
 from cedge_agent.config import make_config
 from cedge_agent.data import GaussianNormalizer
+from cedge_agent.memory import keep_freed_memory
 from cedge_agent.diffusion import TrajectoryPrior, _ema_update, prior_loss
 from cedge_agent.energies import EnergySet, return_loss
 from cedge_agent.precision import native_bfloat16, preset_dtype
@@ -171,6 +172,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)
+    keep_freed_memory()  # as train.py and evaluate.py run (cedge_agent.memory)
     peer = import_peer(args.peer)
     print(f"threads={args.threads}, load average {os.getloadavg()[0]:.2f}, native bfloat16: "
           f"{native_bfloat16('cpu')}; median of {args.reps} steps; "

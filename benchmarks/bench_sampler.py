@@ -41,6 +41,7 @@ from cedge_agent.config import GuidanceConfig, make_config
 from cedge_agent.data import GaussianNormalizer
 from cedge_agent.diffusion import TrajectoryPrior
 from cedge_agent.energies import EnergySet
+from cedge_agent.memory import keep_freed_memory
 from cedge_agent.precision import native_bfloat16, preset_dtype
 
 DIMS = {"HalfCheetah": (17, 6), "Walker2d": (17, 6), "Hopper": (11, 3)}
@@ -61,8 +62,10 @@ def matmul_gflops(dtype: torch.dtype, n: int = 1024, reps: int = 10) -> float:
     return 2 * n**3 * reps / (time.perf_counter() - t) / 1e9
 
 
-def build(robot: str, dtype: str, preset: str = "paper", compiled: bool = False, guided: bool = True) -> CEDGEPlanner:
-    """A planner of random weights; ``guided=False`` keeps 64 candidates but no energy term guides."""
+def build(robot: str, dtype: str, preset: str = "paper", compiled: bool = False, guided: bool = True,
+          processes: int = 1) -> CEDGEPlanner:
+    """A planner of random weights; ``guided=False`` keeps 64 candidates but no energy term guides;
+    ``processes`` > 1 splits each decision over that many 1-thread processes."""
     cfg = make_config(preset, robot)
     od, ad = DIMS[robot]
     torch.manual_seed(0)
@@ -71,7 +74,7 @@ def build(robot: str, dtype: str, preset: str = "paper", compiled: bool = False,
     g = GuidanceConfig(dtype=dtype, n_candidates=64, compile=compiled)
     if not guided:
         g = dataclasses.replace(g, use_domain=False, use_return=False, use_policy=False)
-    return CEDGEPlanner(prior, es, g, seed=0)
+    return CEDGEPlanner(prior, es, g, seed=0, processes=processes)
 
 
 def decision_rate(p: CEDGEPlanner, obs: np.ndarray, reps: int) -> tuple[float, float]:
@@ -136,6 +139,10 @@ def main() -> None:
     ap.add_argument("--preset", default="paper", help="architecture preset (paper; cpu has a narrower return net)")
     ap.add_argument("--modes", nargs="+", default=["compiled"], choices=["eager", "compiled"],
                     help="compiled: GuidanceConfig(compile=True); compilation is timed separately (first decision)")
+    ap.add_argument("--processes", nargs="+", type=int, default=[1],
+                    help="planner processes per decision (P > 1: P single-thread processes share the rows)")
+    ap.add_argument("--malloc-defaults", action="store_true",
+                    help="leave glibc's malloc thresholds alone (train.py and evaluate.py keep freed memory)")
     ap.add_argument("--breakdown", action="store_true", help="denoiser / energy gradients / host / env stepping")
     ap.add_argument("--load", action="store_true", help="also measure beside one busy process")
     ap.add_argument("--peer", default=None, help="a CleanDiffuser checkout: time its Diffuser decision beside ours")
@@ -149,10 +156,11 @@ def main() -> None:
     peer_rate: dict[tuple[str, int], float] = {}
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)  # saved weights hold denormal floats: measured as train.py and evaluate.py run
+    kept = False if args.malloc_defaults else keep_freed_memory()
     peak = {"float32": matmul_gflops(torch.float32), "bfloat16": matmul_gflops(torch.bfloat16)}
-    print(f"preset={args.preset} threads={args.threads} native bfloat16={native_bfloat16('cpu')}; measured 1024^3 matmul: float32 {peak['float32']:.1f} GFLOP/s, "
+    print(f"preset={args.preset} threads={args.threads} freed memory kept={kept} native bfloat16={native_bfloat16('cpu')}; measured 1024^3 matmul: float32 {peak['float32']:.1f} GFLOP/s, "
           f"bfloat16 {peak['bfloat16']:.1f} GFLOP/s")
-    head = (f"{'robot':12s} {'H':>3s} {'envs':>4s} {'dtype':9s} {'mode':>8s} {'latency_s':>9s} {'env-dec/s':>9s} "
+    head = (f"{'robot':12s} {'H':>3s} {'envs':>4s} {'dtype':9s} {'mode':>8s} {'procs':>5s} {'latency_s':>9s} {'env-dec/s':>9s} "
             f"{'target':>6s} {'% of matmul':>11s} {'compile_s':>9s}")
     if args.breakdown:
         head += f" {'denoiser':>8s} {'energies':>8s} {'host':>6s} {'env step':>8s}"
@@ -161,16 +169,17 @@ def main() -> None:
     if peer:
         head += f" {'peer dec/s':>10s} {'vs 5x peer':>10s}"
     print(head)
-    for robot, dtype, mode in [(r, d, m) for r in args.robots for d in args.dtypes for m in args.modes]:
+    for robot, dtype, mode, procs in [(r, d, m, q) for r in args.robots for d in args.dtypes for m in args.modes
+                                      for q in args.processes]:
         compiled = mode == "compiled"
-        p = build(robot, dtype, args.preset, compiled=compiled)
+        p = build(robot, dtype, args.preset, compiled=compiled, processes=procs)
         unguided = build(robot, dtype, args.preset, compiled=compiled, guided=False) if args.breakdown else None
         for n_env in args.envs:
             obs = np.random.default_rng(0).normal(size=(n_env, DIMS[robot][0])).astype(np.float32)
             lat, first = decision_rate(p, obs, args.reps)
             frac = decision_flops(p, n_env * 64) / lat / 1e9 / peak[dtype]
             target = TARGETS.get((robot, n_env))
-            line = (f"{robot:12s} {p.prior.horizon:3d} {n_env:4d} {dtype:9s} {mode:>8s} {lat:9.3f} {n_env / lat:9.2f} "
+            line = (f"{robot:12s} {p.prior.horizon:3d} {n_env:4d} {dtype:9s} {mode:>8s} {procs:5d} {lat:9.3f} {n_env / lat:9.2f} "
                     f"{target if target else '':>6} {100 * frac:10.1f}% {max(first - lat, 0.0):9.1f}")
             if args.breakdown:
                 lat_u, _ = decision_rate(unguided, obs, args.reps)
@@ -195,6 +204,7 @@ def main() -> None:
                 pr = peer_rate[robot, n_env]
                 line += f" {pr:10.2f} {(n_env / lat) / (5 * pr):9.2f}x"
             print(line, flush=True)
+        p.close()  # its worker processes, if any
 
 
 if __name__ == "__main__":

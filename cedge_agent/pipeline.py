@@ -897,16 +897,20 @@ def check_agent_fits(agent, task: str, cross_task: bool = False) -> None:
                          "anyway (results go to their own directory)")
 
 
-def load_agent(path: str, device: str = "cpu"):
-    """A CEDGE planner directory or any SB3 model zip, ready for `predict()`."""
+def load_agent(path: str, device: str = "cpu", processes: int = 1):
+    """A CEDGE planner directory or any SB3 model zip, ready for `predict()`; ``processes`` > 1 splits
+    a planner's decisions over that many 1-thread processes (planners only)."""
     if os.path.isdir(path):
         from cedge_agent.planner import PLANNER_JSON, CEDGEPlanner
 
         if not os.path.exists(os.path.join(path, PLANNER_JSON)):
             raise ValueError(f"{path} is a directory but not a CEDGE planner (no {PLANNER_JSON}); pass a planner or a model zip")
-        return CEDGEPlanner.load(path, device=device)
+        return CEDGEPlanner.load(path, device=device, processes=processes)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"no model at {path}; pass a CEDGE planner directory or an SB3 model zip")
+    if processes != 1:
+        raise ValueError(f"--processes {processes} splits a CEDGE planner's decisions; {path} is a model zip "
+                         "(its policy acts in one process): leave --processes at 1")
     from cedge_agent.sb3_zip import load_sb3_zip
 
     return load_sb3_zip(path, device)

@@ -58,13 +58,19 @@ class CEDGEPlanner:
         guidance: GuidanceConfig (terms, lambdas, rho, temperature, candidates, dtype).
         action_space: Box the first action is clipped to; default [-1, 1]^act_dim.
         seed: seed of the planner's generator.
+        replan_every: actions executed from each plan before the next one (1: replan every step).
+        processes: P > 1 splits each decision's rows over P single-thread processes on CPU (this
+            one and P - 1 workers it starts; cedge_agent.shards): on a small CPU faster than P
+            threads. Actions match P = 1's to rounding, not bit for bit.
     """
 
     def __init__(self, prior: TrajectoryPrior, energies: EnergySet | None = None,
                  guidance: GuidanceConfig | None = None, action_space: spaces.Box | None = None,
-                 seed: int = 0, replan_every: int = 1) -> None:
+                 seed: int = 0, replan_every: int = 1, processes: int = 1) -> None:
         if not 1 <= int(replan_every) <= prior.horizon:
             raise ValueError(f"replan_every must be in [1, horizon={prior.horizon}], got {replan_every}")
+        if int(processes) < 1:
+            raise ValueError(f"processes must be >= 1, got {processes}")
         # Receding horizon: plan, execute the first `replan_every` actions of the chosen segment,
         # plan again (1 = replan at every step, as in the paper). Any episode start replans.
         self.replan_every = int(replan_every)
@@ -89,6 +95,11 @@ class CEDGEPlanner:
                 p.requires_grad_(False)
         self.sampler = GuidedSampler.from_models(self.prior, self.energies, self.guidance)
         self.threads = LoadAwareThreads()
+        # processes > 1: each decision's rows are split over that many 1-thread processes
+        # (cedge_agent.shards), started at the first decision; while other processes hold cores the
+        # decision runs here alone, on the cores left
+        self.processes = int(processes) if prior.device.type == "cpu" else 1
+        self._shards = None
         self._graph_sizes: set[int] = set()  # env batch sizes the compiled sampler has graphs for
         self.seed = int(seed)
         self.device = prior.device
@@ -102,6 +113,12 @@ class CEDGEPlanner:
         self.generator.manual_seed(self.seed)
         self._plan_actions = None
 
+    def close(self) -> None:
+        """Stop the process shards, if any (they also stop with this planner or its process)."""
+        if self._shards is not None:
+            self._shards.close()
+            self._shards = None
+
     def set_random_seed(self, seed: int) -> None:
         """SB3's name for :meth:`set_seed` (``odrl_envs.evaluation.evaluate`` seeds agents through it)."""
         self.set_seed(seed)
@@ -114,12 +131,31 @@ class CEDGEPlanner:
         b, c = obs.shape[0], self.guidance.n_candidates if self.energies is not None else 1
         # |z| <= OBS_Z_CLIP: an observation far outside the data still plans to finite actions
         first = self.prior.normalizer.normalize(obs.to(self.device, torch.float32)).clamp(-OBS_Z_CLIP, OBS_Z_CLIP)
+        new_graph = self.sampler.compiled and b not in self._graph_sizes
         rows = graph_batch(b, self._graph_sizes) if self.sampler.compiled else b
+        new_graph = new_graph and rows == b
         if rows > b:  # padding rows (copies of the first env) fill an existing compiled graph
             first = torch.cat([first, first[:1].expand(rows - b, -1)])
         first = first.repeat_interleave(c, dim=0)
-        with self.threads.burst():  # fewer threads while other processes hold cores (cedge_agent.threads)
-            out = self.sampler.sample(first_obs=first, generator=generator or self.generator)
+        gen = generator or self.generator
+        if self.processes > 1:
+            # process shards synchronise once per decision, not at every kernel as threads do, so
+            # beside a busy process they slow down by its share of the cores and need no thread choice
+            if self._shards is None:
+                from cedge_agent.shards import ShardedSampling
+
+                self._shards = ShardedSampling(self, self.processes)
+            before = torch.get_num_threads()
+            torch.set_num_threads(1)
+            try:
+                out = self._shards.sample(first, gen)
+            finally:
+                torch.set_num_threads(before)
+        else:
+            # fewer threads while other processes hold cores (cedge_agent.threads); a decision that
+            # compiles a graph is not measured: inductor's compile workers are this run's own load
+            with self.threads.burst(measure=not new_graph):
+                out = self.sampler.sample(first_obs=first, generator=gen)
         real = out.trajectories[: b * c]  # env-major rows: the padding comes last
         traj = real.view(b, c, self.prior.horizon, -1)
         if self.energies is not None:
@@ -197,10 +233,13 @@ class CEDGEPlanner:
 
     @classmethod
     def load(cls, path: str, device: str | torch.device = "cpu", prior: TrajectoryPrior | str | None = None,
-             observation_space: spaces.Space | None = None, guidance: GuidanceConfig | None = None) -> "CEDGEPlanner":
+             observation_space: spaces.Space | None = None, guidance: GuidanceConfig | None = None,
+             processes: int = 1) -> "CEDGEPlanner":
         """Load a saved planner. ``prior`` (object or directory) replaces the stored prior: the energies
         must have been trained against it. ``observation_space`` (e.g. ``env.observation_space``) is
-        checked against the planner's observation size. ``guidance`` overrides the stored one."""
+        checked against the planner's observation size. ``guidance`` overrides the stored one.
+        ``processes``: split each decision over that many 1-thread processes (a run-time choice,
+        not stored)."""
         meta = load_json(os.path.join(path, PLANNER_JSON))
         if meta.get("kind") != "cedge-planner":
             raise ValueError(f"{path}: not a CEDGE planner directory (kind={meta.get('kind')!r})")
@@ -231,4 +270,4 @@ class CEDGEPlanner:
             raise ValueError(f"{where}: sizes (obs {obs_dim}, act {act_dim}, replan_every {replan}) do not fit its prior "
                              f"(obs {prior.obs_dim}, act {prior.act_dim}, horizon {prior.horizon})")
         space = spaces.Box(low.astype(np.float32), high.astype(np.float32))
-        return cls(prior, energies, g, space, seed, replan_every=replan)
+        return cls(prior, energies, g, space, seed, replan_every=replan, processes=processes)

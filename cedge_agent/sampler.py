@@ -266,7 +266,8 @@ class GuidedSampler:
 
     @torch.no_grad()
     def sample(self, n: int | None = None, first_obs: torch.Tensor | None = None,
-               generator: torch.Generator | None = None, return_energies: bool = False) -> SampleOutput:
+               generator: torch.Generator | None = None, return_energies: bool = False,
+               shard: tuple[int, int] | None = None) -> SampleOutput:
         """Draw N guided samples.
 
         Args:
@@ -274,6 +275,10 @@ class GuidedSampler:
             first_obs: None (unconditioned) or (N, obs_dim) NORMALIZED first states to inpaint.
             generator: torch.Generator on the sampler's device, for reproducibility.
             return_energies: also evaluate every available energy on the final samples (k = 0).
+            shard: (first row, total rows): these N samples are rows first..first+N-1 of a call of
+                ``total`` samples. The noise of the whole call is drawn (the generator advances as that
+                call's would) and these rows' share is used, so shards of one call, sampled apart,
+                are that call's samples (to the rounding of matmuls at another batch size).
         Returns:
             SampleOutput with trajectories (N, H, obs+act) normalized (float32).
         """
@@ -288,7 +293,15 @@ class GuidedSampler:
         elif n is None or n < 1:
             raise ValueError("pass n >= 1 (number of samples) when first_obs is None")
         dev, g = self.device, self.guidance
-        x = g.temperature * torch.randn((n, H, C), generator=generator, device=dev)
+        lo, total = (0, n) if shard is None else (int(shard[0]), int(shard[1]))
+        if not 0 <= lo <= total - n:
+            raise ValueError(f"shard={shard}: rows {lo}..{lo + n - 1} are not inside a call of {total} rows")
+
+        def randn() -> torch.Tensor:  # this shard's rows of the whole call's noise
+            z = torch.randn((total, H, C), generator=generator, device=dev)
+            return z if total == n else z[lo : lo + n]
+
+        x = g.temperature * randn()
         cond = first_obs is not None
         known_ch = torch.zeros((n, H, 1), device=dev)
         free = torch.ones((1, H, C), device=dev)
@@ -298,7 +311,7 @@ class GuidedSampler:
             x[:, 0, :od] = first_obs
         if self._step_fn is None:
             for k in self.steps:
-                noise = torch.randn((n, H, C), generator=generator, device=dev) if k > 1 else None
+                noise = randn() if k > 1 else None
                 x = self._step(x, self._levels[k], known_ch, free, self._coef[k], noise, first_obs,
                                k in self.guided_steps)
         else:
@@ -306,7 +319,7 @@ class GuidedSampler:
             # for guided and one for unguided steps)
             zeros = torch.zeros((n, H, C), device=dev)
             for k in self.steps:
-                noise = torch.randn((n, H, C), generator=generator, device=dev) if k > 1 else zeros
+                noise = randn() if k > 1 else zeros
                 x = self._compiled_step(x, self._levels[k], known_ch, free, self._coef_t[k], noise, first_obs,
                                         k in self.guided_steps)
         if self.rollout_model is not None:

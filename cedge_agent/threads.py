@@ -50,9 +50,11 @@ class LoadAwareThreads:
             coarse for them); the earlier estimate stands.
         cores: cores of this machine (default: the ones this process may run on).
         enabled: False keeps the caller's thread count for every burst.
+        probe_first: measure the load for 0.2 s before the first burst (:meth:`probe`).
     """
 
-    def __init__(self, min_burst_s: float = 0.05, cores: int | None = None, enabled: bool = True) -> None:
+    def __init__(self, min_burst_s: float = 0.05, cores: int | None = None, enabled: bool = True,
+                 probe_first: bool = True) -> None:
         # enabled=False: every burst runs on the caller's count (bitwise-repeatable numerics: a
         # matmul or reduction may round differently on another thread count)
         self.enabled = bool(enabled)
@@ -62,6 +64,7 @@ class LoadAwareThreads:
         self.cores = int(cores)
         # cores other processes kept busy during recent bursts (see record)
         self.others_busy = 0.0
+        self._probed = not probe_first  # whether the first burst's probe ran (or is not wanted)
 
     def record(self, others_busy: float) -> None:
         """Take one burst's measurement of the cores other processes kept busy.
@@ -81,19 +84,35 @@ class LoadAwareThreads:
         free = self.cores - int(self.others_busy + 0.65)
         return max(1, min(int(ceiling), free))
 
-    @contextlib.contextmanager
-    def burst(self) -> Iterator[int]:
-        ceiling = torch.get_num_threads()
-        n = self.choose(ceiling)
+    def probe(self, seconds: float = 0.2) -> None:
+        """Measure other processes' load while this one sleeps ``seconds`` (the first burst does it:
+        a first burst on every core beside a busy process can take ten times its normal length)."""
+        self._probed = True
         busy0, own0, t0 = _busy_cpu_seconds(), _own_cpu_seconds(), time.perf_counter()
-        if n != ceiling:
+        if busy0 is None:
+            return
+        time.sleep(seconds)
+        busy1 = _busy_cpu_seconds()
+        if busy1 is not None:
+            self.record(((busy1 - busy0) - (_own_cpu_seconds() - own0)) / (time.perf_counter() - t0))
+
+    @contextlib.contextmanager
+    def burst(self, measure: bool = True) -> Iterator[int]:
+        """Run the burst on ``choose()`` of the caller's thread count; ``measure=False``: do not take
+        this burst's load measurement (one whose own helper processes ran, such as compilation)."""
+        if self.enabled and not self._probed and self.cores > 1:
+            self.probe()
+        current = torch.get_num_threads()
+        n = self.choose(current)
+        busy0, own0, t0 = _busy_cpu_seconds(), _own_cpu_seconds(), time.perf_counter()
+        if n != current:
             torch.set_num_threads(n)
         try:
             yield n
         finally:
-            if n != ceiling:
-                torch.set_num_threads(ceiling)
+            if n != current:
+                torch.set_num_threads(current)
             busy1, wall = _busy_cpu_seconds(), time.perf_counter() - t0
-            if busy0 is not None and busy1 is not None and wall >= self.min_burst_s:
+            if measure and busy0 is not None and busy1 is not None and wall >= self.min_burst_s:
                 others = (busy1 - busy0) - (_own_cpu_seconds() - own0)
                 self.record(others / wall)

@@ -109,3 +109,12 @@ def test_unwritable_xml_cache_falls_back_to_a_private_temporary_one(monkeypatch)
     env.step(env.action_space.sample())
     assert not env.unwrapped.fullpath.startswith(UNWRITABLE) and os.path.exists(env.unwrapped.fullpath)
     env.close()
+
+
+def test_evaluate_processes_applies_to_planners_only(tmp_path, capsys):
+    model = tmp_path / "policy.zip"
+    model.write_bytes(b"PK")  # refused for --processes before the file is read
+    assert evaluate.main(["--model", str(model), "--task", TASK, "--processes", "2", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "--processes 2 splits a CEDGE planner's decisions" in err and "leave --processes at 1" in err
+    assert not (tmp_path / "o").exists()

@@ -47,7 +47,7 @@ def test_burst_sets_and_restores_the_callers_threads():
     before = torch.get_num_threads()
     try:
         torch.set_num_threads(2)
-        t = LoadAwareThreads(cores=2, min_burst_s=10.0)  # too long to be measured: the estimate stays
+        t = LoadAwareThreads(cores=2, min_burst_s=10.0, probe_first=False)  # too long to be measured: the estimate stays
         t.others_busy = 1.0
         with t.burst() as n:
             assert n == 1 and torch.get_num_threads() == 1
@@ -99,3 +99,28 @@ def test_this_process_own_work_is_not_counted_as_others():
                 pass
     assert t.others_busy < 0.5
     assert t.choose(2) == 2
+
+
+@pytest.mark.skipif(_busy_cpu_seconds() is None, reason="needs Linux /proc/stat")
+def test_the_first_burst_probes_the_load_before_choosing_its_threads():
+    import subprocess
+    import sys
+    import time
+
+    busy = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    before = torch.get_num_threads()
+    try:
+        time.sleep(0.3)
+        torch.set_num_threads(2)
+        t = LoadAwareThreads(cores=2, min_burst_s=10.0)
+        with t.burst() as n:  # a busy process holds one of two cores: the first burst already knows it
+            assert n == 1
+        assert t.others_busy >= 0.6
+        t2 = LoadAwareThreads(cores=2, min_burst_s=0.0, probe_first=False)
+        with t2.burst(measure=False):
+            time.sleep(0.3)
+        assert t2.others_busy == 0.0  # a burst told not to measure leaves the estimate alone
+    finally:
+        busy.kill()
+        busy.wait()
+        torch.set_num_threads(before)
