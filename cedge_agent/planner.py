@@ -96,8 +96,7 @@ class CEDGEPlanner:
         self.sampler = GuidedSampler.from_models(self.prior, self.energies, self.guidance)
         self.threads = LoadAwareThreads()
         # processes > 1: each decision's rows are split over that many 1-thread processes
-        # (cedge_agent.shards), started at the first decision; while other processes hold cores the
-        # decision runs here alone, on the cores left
+        # (cedge_agent.shards), started at the first decision
         self.processes = int(processes) if prior.device.type == "cpu" else 1
         self._shards = None
         self._graph_sizes: set[int] = set()  # env batch sizes the compiled sampler has graphs for

@@ -8,8 +8,9 @@ beside one busy process, 7.9 on 1 thread beside it.
 
 :class:`LoadAwareThreads` measures, during each burst, how many cores OTHER processes kept busy
 (Linux ``/proc/stat`` minus this process's own CPU time) and runs the next burst on the caller's
-thread count less those cores (never below one). Elsewhere (no ``/proc/stat``) it keeps the
-caller's count. The caller's setting is restored after every burst.
+thread count less those cores (never below one); before the first burst it measures for 0.2 s
+while sleeping, so a first burst does not start on every core beside a busy process. Elsewhere
+(no ``/proc/stat``) it keeps the caller's count. The caller's setting is restored after every burst.
 """
 
 from __future__ import annotations
