@@ -1,11 +1,11 @@
 """A planner's sampler calls split across processes: each of P single-thread processes samples a
 contiguous share of the rows (envs x candidates).
 
-Why processes and not threads: a guided decision is a long chain of small kernels, and one
-process on two threads waits at every kernel's end for the slower thread. Measured on this
-project's 2-core AMD CPU (Walker2d, H = 32, 10 envs x 64 candidates, bfloat16, compiled, idle):
-7.94 s per decision on 2 threads, 10.02 s on 1, and 4.8-5.3 s for two 1-thread processes with
-5 envs each, side by side (benchmarks/bench_sampler.py --processes 2 gives the current figures).
+Processes synchronise once per decision, threads at the end of every kernel. Measured on this
+project's 2-core AMD VM (benchmarks/bench_sampler.py --processes 2, docs/RESULTS.md stop 30):
+no faster than two threads when idle (HalfCheetah 6.53 / 22.76, Walker2d 1.73 / 3.20
+env-decisions/s with 1 / 10 envs) and 0.39-0.69 of idle speed beside a busy process, so planners
+default to one process; the option stays for machines where threads scale worse.
 
 Every process draws the noise of the whole call from a copy of the caller's generator and keeps
 its own rows (``GuidedSampler.sample(shard=...)``), so the shards make up the samples of one
