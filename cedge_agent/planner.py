@@ -60,8 +60,8 @@ class CEDGEPlanner:
         seed: seed of the planner's generator.
         replan_every: actions executed from each plan before the next one (1: replan every step).
         processes: P > 1 splits each decision's rows over P single-thread processes on CPU (this
-            one and P - 1 workers it starts; cedge_agent.shards): on a small CPU faster than P
-            threads. Actions match P = 1's to rounding, not bit for bit.
+            one and P - 1 workers it starts; cedge_agent.shards). On this project's 2-core CPU no
+            faster than P threads (docs/RESULTS.md, stop 30). Actions match P = 1's to rounding.
     """
 
     def __init__(self, prior: TrajectoryPrior, energies: EnergySet | None = None,
