@@ -33,9 +33,9 @@ import torch
 
 from cedge_agent.config import make_config
 from cedge_agent.data import GaussianNormalizer
-from cedge_agent.memory import keep_freed_memory
 from cedge_agent.diffusion import TrajectoryPrior, _ema_update, prior_loss
 from cedge_agent.energies import EnergySet, return_loss
+from cedge_agent.memory import keep_freed_memory
 from cedge_agent.precision import native_bfloat16, preset_dtype
 
 DIMS = {"HalfCheetah": (17, 6), "Walker2d": (17, 6), "Hopper": (11, 3)}

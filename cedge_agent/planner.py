@@ -130,9 +130,9 @@ class CEDGEPlanner:
         b, c = obs.shape[0], self.guidance.n_candidates if self.energies is not None else 1
         # |z| <= OBS_Z_CLIP: an observation far outside the data still plans to finite actions
         first = self.prior.normalizer.normalize(obs.to(self.device, torch.float32)).clamp(-OBS_Z_CLIP, OBS_Z_CLIP)
-        new_graph = self.sampler.compiled and b not in self._graph_sizes
+        graphs = len(self._graph_sizes)
         rows = graph_batch(b, self._graph_sizes) if self.sampler.compiled else b
-        new_graph = new_graph and rows == b
+        new_graph = len(self._graph_sizes) > graphs  # this decision compiles its graph
         if rows > b:  # padding rows (copies of the first env) fill an existing compiled graph
             first = torch.cat([first, first[:1].expand(rows - b, -1)])
         first = first.repeat_interleave(c, dim=0)

@@ -85,17 +85,24 @@ class LoadAwareThreads:
         free = self.cores - int(self.others_busy + 0.65)
         return max(1, min(int(ceiling), free))
 
+    @contextlib.contextmanager
+    def _measured(self, min_s: float) -> Iterator[None]:
+        """Record the cores other processes kept busy during the block, if it lasted ``min_s`` or more."""
+        busy0, own0, t0 = _busy_cpu_seconds(), _own_cpu_seconds(), time.perf_counter()
+        try:
+            yield
+        finally:
+            busy1, wall = _busy_cpu_seconds(), time.perf_counter() - t0
+            if busy0 is not None and busy1 is not None and wall >= min_s:
+                self.record(((busy1 - busy0) - (_own_cpu_seconds() - own0)) / wall)
+
     def probe(self, seconds: float = 0.2) -> None:
         """Measure other processes' load while this one sleeps ``seconds`` (the first burst does it:
         a first burst on every core beside a busy process can take ten times its normal length)."""
         self._probed = True
-        busy0, own0, t0 = _busy_cpu_seconds(), _own_cpu_seconds(), time.perf_counter()
-        if busy0 is None:
-            return
-        time.sleep(seconds)
-        busy1 = _busy_cpu_seconds()
-        if busy1 is not None:
-            self.record(((busy1 - busy0) - (_own_cpu_seconds() - own0)) / (time.perf_counter() - t0))
+        if _busy_cpu_seconds() is not None:
+            with self._measured(0.0):
+                time.sleep(seconds)
 
     @contextlib.contextmanager
     def burst(self, measure: bool = True) -> Iterator[int]:
@@ -105,15 +112,11 @@ class LoadAwareThreads:
             self.probe()
         current = torch.get_num_threads()
         n = self.choose(current)
-        busy0, own0, t0 = _busy_cpu_seconds(), _own_cpu_seconds(), time.perf_counter()
         if n != current:
             torch.set_num_threads(n)
         try:
-            yield n
+            with self._measured(self.min_burst_s) if measure else contextlib.nullcontext():
+                yield n
         finally:
             if n != current:
                 torch.set_num_threads(current)
-            busy1, wall = _busy_cpu_seconds(), time.perf_counter() - t0
-            if measure and busy0 is not None and busy1 is not None and wall >= self.min_burst_s:
-                others = (busy1 - busy0) - (_own_cpu_seconds() - own0)
-                self.record(others / wall)

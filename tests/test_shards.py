@@ -86,7 +86,8 @@ def test_messages_round_trip_numbers_only(tmp_path):
     with open(path, "rb") as f:
         header, (a2, b2) = receive_message(f)
     assert header == {"lo": 3, "total": 9}
-    np.testing.assert_array_equal(a2, a) and np.testing.assert_array_equal(b2, b)
+    np.testing.assert_array_equal(a2, a)
+    np.testing.assert_array_equal(b2, b)
     with open(path, "rb") as f:
         f.read(4)
         with pytest.raises((EOFError, ValueError)):
