@@ -9,7 +9,9 @@ how it holds up beside another busy process.
 Networks are the paper-size architectures with random weights (timing does not depend on the
 weights); every decision is 64 candidates x 20 denoising steps with all three energies guiding.
 
-Columns: env-decisions/s against the target (5x CleanDiffuser's figure on this CPU); with
+Columns: env-decisions/s against the target (5x CleanDiffuser's figure on this CPU), and the
+1024^3 matmul's GFLOP/s taken right after the case (the machine's speed at the time: a VM's drifts
+by a third within minutes, so compare a case's figure with its own); with
 ``--breakdown`` the share of a decision spent in the denoiser (an unguided decision of the same
 batch), in the energy gradients (guided minus unguided), in host overhead (the profiler's wall
 time outside every kernel: Python, dynamo's guards, dispatch), the env stepping of one vector step
@@ -161,7 +163,7 @@ def main() -> None:
     print(f"preset={args.preset} threads={args.threads} freed memory kept={kept} native bfloat16={native_bfloat16('cpu')}; measured 1024^3 matmul: float32 {peak['float32']:.1f} GFLOP/s, "
           f"bfloat16 {peak['bfloat16']:.1f} GFLOP/s")
     head = (f"{'robot':12s} {'H':>3s} {'envs':>4s} {'dtype':9s} {'mode':>8s} {'procs':>5s} {'latency_s':>9s} {'env-dec/s':>9s} "
-            f"{'target':>6s} {'% of matmul':>11s} {'compile_s':>9s}")
+            f"{'target':>6s} {'% of matmul':>11s} {'compile_s':>9s} {'matmul now':>10s}")
     if args.breakdown:
         head += f" {'denoiser':>8s} {'energies':>8s} {'host':>6s} {'env step':>8s}"
     if args.load:
@@ -177,10 +179,12 @@ def main() -> None:
         for n_env in args.envs:
             obs = np.random.default_rng(0).normal(size=(n_env, DIMS[robot][0])).astype(np.float32)
             lat, first = decision_rate(p, obs, args.reps)
+            # this VM's own speed drifts by a third within minutes: its matmul right after the case
+            now = matmul_gflops(getattr(torch, dtype))
             frac = decision_flops(p, n_env * 64) / lat / 1e9 / peak[dtype]
             target = TARGETS.get((robot, n_env))
             line = (f"{robot:12s} {p.prior.horizon:3d} {n_env:4d} {dtype:9s} {mode:>8s} {procs:5d} {lat:9.3f} {n_env / lat:9.2f} "
-                    f"{target if target else '':>6} {100 * frac:10.1f}% {max(first - lat, 0.0):9.1f}")
+                    f"{target if target else '':>6} {100 * frac:10.1f}% {max(first - lat, 0.0):9.1f} {now:10.0f}")
             if args.breakdown:
                 lat_u, _ = decision_rate(unguided, obs, args.reps)
                 host = host_overhead(p, obs)

@@ -36,7 +36,7 @@ def graph_batch(b: int, graph_sizes: set[int]) -> int:
     """The batch size a compiled sampler runs ``b`` envs at; adds it to ``graph_sizes`` when new.
 
     A compiled step is one graph per batch size (two: guided and unguided steps), compiled on first
-    use (tens of seconds) and capped by dynamo's recompile limit. When envs leave an evaluation one
+    use (tens of seconds); a process holds up to ``sampler.RECOMPILE_LIMIT`` of them. When envs leave an evaluation one
     by one, ``b`` envs run on the smallest existing graph of at most 2b rows (the spare rows are
     padding), else a graph of b rows is compiled: sizes n, then about n/2, n/4, ..., so at most
     log2(n) + 2 graphs and never more than twice the work of the live envs. One env always gets

@@ -22,6 +22,7 @@ so it runs the same on CUDA. All tensors follow the device of the denoiser's par
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import warnings
 from collections.abc import Callable, Mapping
@@ -38,11 +39,21 @@ EnergyFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # (N, H, C), (1
 DenoiseFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 
 
-def _freezing():
-    """Inductor's freezing for the compiled step only (a global setting would reach training graphs)."""
+# Graphs of the compiled step one process may hold: every GuidedSampler shares the step's code, and
+# each holds a graph per batch size, guided or not, and thread count (dynamo's default of 8 would
+# send later graphs, such as a planner's after the synthetic stage's samplers, to eager mode).
+RECOMPILE_LIMIT = 64
+
+
+@contextlib.contextmanager
+def _compiling():
+    """Inductor's freezing for the compiled step only (a global setting would reach training graphs),
+    and room for the graphs of every sampler of the process."""
+    import torch._dynamo.config as dynamo_config
     import torch._inductor.config as inductor_config
 
-    return inductor_config.patch(freezing=True)
+    with inductor_config.patch(freezing=True), dynamo_config.patch(recompile_limit=RECOMPILE_LIMIT):
+        yield
 
 
 @dataclass
@@ -114,6 +125,8 @@ class GuidedSampler:
         self._levels = {k: torch.full((1,), float(k), device=self.device) for k in [*self.steps, 0]}
         self._step_fn: Callable | None = None  # the compiled step; None: eager
         self.compile_failed = False  # set when torch.compile failed and sampling runs eager
+        self._warm_graphs: set[tuple] = set()  # keys of compiled graphs that have run (see _compiled_step)
+        self._guarded_graphs: set[tuple] = set()  # keys whose graphs need every guard
         if g.compile:
             # freezing: the networks' weights become constants of the compiled step, so their bf16
             # casts and layout changes happen once at compile time and linear layers run on
@@ -239,13 +252,42 @@ class GuidedSampler:
             x[:, t + 1, :od] += beta * (pred - x[:, t + 1, :od])
         return x
 
+    def _graph_key(self, x: torch.Tensor, first_obs: torch.Tensor | None, guide: bool) -> tuple:
+        """What selects (or would recompile) the compiled step's graph: the batch's shape, dtype and
+        device, conditioning, guided or not, the guidance and networks it was traced with, and the
+        global state dynamo guards (threads, grad mode, autocast, default dtype, determinism)."""
+        return (tuple(x.shape), x.dtype, x.device, first_obs is None, bool(guide), self.guidance, id(self.denoise),
+                tuple(id(fn) for _, fn in self.active), id(self.dynamics), torch.get_num_threads(),
+                torch.is_grad_enabled(), torch.is_autocast_enabled(self.device.type), torch.get_default_dtype(),
+                torch.are_deterministic_algorithms_enabled())
+
     def _compiled_step(self, *args: Any) -> torch.Tensor:
-        """The compiled step; if compilation fails, warn once and sample eagerly from then on."""
+        """The compiled step; if compilation fails, warn once and sample eagerly from then on.
+
+        A graph that has already run for the same key skips dynamo's guard evaluation (about 1,300
+        guards over the networks' modules and parameters, ~0.5 ms per step: a tenth of a HalfCheetah
+        1-env decision). Only the guards that tell the cached graphs apart run; the key holds
+        everything else those guards check that can change here, so a new key runs every guard and
+        recompiles as before.
+        """
         if self._step_fn is None:  # an earlier step of this call already fell back
             return self._step(*args)
+        key = self._graph_key(args[0], args[6], args[7])
+        if key in self._warm_graphs:
+            try:
+                with torch.compiler.set_stance("default", skip_guard_eval_unsafe=True):
+                    return self._step_fn(*args)
+            except RuntimeError as exc:  # dynamo found no graph by the telling guards alone: guard this key fully
+                if "skip_guard_eval_unsafe" not in str(exc):
+                    raise
+                self._warm_graphs.discard(key)
+                self._guarded_graphs.add(key)
         try:
-            with _freezing():  # compilation (first call per batch size) happens inside the call
-                return self._step_fn(*args)
+            with _compiling():  # compilation (first call per batch size) happens inside the call
+                out = self._step_fn(*args)
+            if key not in self._guarded_graphs:
+                self._warm_graphs.add(key)
+            return out
         except Exception as exc:  # inductor needs a C++ compiler; never lose a run over it
             warnings.warn(f"GuidedSampler: torch.compile failed ({type(exc).__name__}: {exc}); sampling in eager mode",
                           RuntimeWarning, stacklevel=3)

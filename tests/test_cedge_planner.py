@@ -178,6 +178,38 @@ def test_compiled_sampler_draws_the_eager_samples(planner):
     assert (drawn[True] - out[True]).abs().max() > 1e-3
 
 
+@pytest.mark.slow  # compilations: minutes on a 2-core AVX2 CPU (`pytest -m slow`)
+def test_compiled_sampler_skipping_guards_still_picks_each_calls_graph(planner):
+    """Warm graphs run without dynamo's full guard evaluation: with twelve cached graphs (three batch
+    sizes, guided and unguided steps, two thread counts; more than dynamo's default limit of 8 per
+    function) every call still runs its own compiled graph."""
+    import dataclasses
+
+    from cedge_agent.sampler import GuidedSampler
+
+    p, _, src = planner
+    g = dataclasses.replace(p.guidance, stop_grad_steps=2)  # steps k <= 2 are unguided: a second graph
+    eager = GuidedSampler.from_models(p.prior, p.energies, g)
+    compiled = GuidedSampler.from_models(p.prior, p.energies, dataclasses.replace(g, compile=True))
+    obs = p.prior.normalizer.normalize(torch.as_tensor(src["observations"][:5], dtype=torch.float32))
+    calls = [(3, 1), (5, 1), (4, 1), (3, 1), (5, 2), (4, 2), (3, 2), (5, 1), (4, 2), (3, 1)]
+    threads = torch.get_num_threads()
+    try:
+        for call, (rows, n_threads) in enumerate(calls):
+            torch.set_num_threads(n_threads)
+            first = obs[:rows] + 0.1 * call  # another input each call: a stale graph's output would show
+            got = compiled.sample(first_obs=first, generator=torch.Generator().manual_seed(call)).trajectories
+            if not compiled.compiled:
+                pytest.skip("torch.compile is unavailable here (no C++ compiler)")
+            want = eager.sample(first_obs=first, generator=torch.Generator().manual_seed(call)).trajectories
+            torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-4, msg=f"call {call}: {rows} rows")
+    finally:
+        torch.set_num_threads(threads)
+    # every key compiled once and then ran on the telling guards alone: none had to fall back to the
+    # full evaluation (as a graph sent to eager mode by dynamo's recompile limit would)
+    assert len(compiled._warm_graphs) == 12 and not compiled._guarded_graphs, compiled._guarded_graphs
+
+
 def test_graph_batch_reuses_graphs_of_at_most_twice_the_rows():
     from cedge_agent.planner import graph_batch
 
