@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import inspect
 import warnings
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -43,6 +44,9 @@ DenoiseFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 # each holds a graph per batch size, guided or not, and thread count (dynamo's default of 8 would
 # send later graphs, such as a planner's after the synthetic stage's samplers, to eager mode).
 RECOMPILE_LIMIT = 64
+# torch >= 2.6 can run a warm graph on the guards that tell cached graphs apart (see _compiled_step)
+_CAN_SKIP_GUARDS = hasattr(torch.compiler, "set_stance") and \
+    "skip_guard_eval_unsafe" in inspect.signature(torch.compiler.set_stance).parameters
 
 
 @contextlib.contextmanager
@@ -285,7 +289,7 @@ class GuidedSampler:
         try:
             with _compiling():  # compilation (first call per batch size) happens inside the call
                 out = self._step_fn(*args)
-            if key not in self._guarded_graphs:
+            if _CAN_SKIP_GUARDS and key not in self._guarded_graphs:
                 self._warm_graphs.add(key)
             return out
         except Exception as exc:  # inductor needs a C++ compiler; never lose a run over it

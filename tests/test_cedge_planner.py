@@ -207,7 +207,10 @@ def test_compiled_sampler_skipping_guards_still_picks_each_calls_graph(planner):
         torch.set_num_threads(threads)
     # every key compiled once and then ran on the telling guards alone: none had to fall back to the
     # full evaluation (as a graph sent to eager mode by dynamo's recompile limit would)
-    assert len(compiled._warm_graphs) == 12 and not compiled._guarded_graphs, compiled._guarded_graphs
+    from cedge_agent.sampler import _CAN_SKIP_GUARDS
+
+    assert len(compiled._warm_graphs) == (12 if _CAN_SKIP_GUARDS else 0), len(compiled._warm_graphs)
+    assert not compiled._guarded_graphs, compiled._guarded_graphs
 
 
 def test_graph_batch_reuses_graphs_of_at_most_twice_the_rows():
