@@ -281,23 +281,28 @@ class GuidedSampler:
             try:
                 with torch.compiler.set_stance("default", skip_guard_eval_unsafe=True):
                     return self._step_fn(*args)
-            except RuntimeError as exc:  # dynamo found no graph by the telling guards alone: guard this key fully
+            except Exception as exc:
                 if "skip_guard_eval_unsafe" not in str(exc):
-                    raise
+                    return self._fall_back(exc, args)
+                # dynamo found no graph by the telling guards alone: this key keeps every guard
                 self._warm_graphs.discard(key)
                 self._guarded_graphs.add(key)
         try:
             with _compiling():  # compilation (first call per batch size) happens inside the call
                 out = self._step_fn(*args)
-            if _CAN_SKIP_GUARDS and key not in self._guarded_graphs:
-                self._warm_graphs.add(key)
-            return out
         except Exception as exc:  # inductor needs a C++ compiler; never lose a run over it
-            warnings.warn(f"GuidedSampler: torch.compile failed ({type(exc).__name__}: {exc}); sampling in eager mode",
-                          RuntimeWarning, stacklevel=3)
-            self.compile_failed = True
-            self._step_fn = None
-            return self._step(*args)
+            return self._fall_back(exc, args)
+        if _CAN_SKIP_GUARDS and key not in self._guarded_graphs:
+            self._warm_graphs.add(key)
+        return out
+
+    def _fall_back(self, exc: Exception, args: tuple) -> torch.Tensor:
+        """Warn once that the compiled step failed, and sample eagerly from then on."""
+        warnings.warn(f"GuidedSampler: torch.compile failed ({type(exc).__name__}: {exc}); sampling in eager mode",
+                      RuntimeWarning, stacklevel=4)
+        self.compile_failed = True
+        self._step_fn = None
+        return self._step(*args)
 
     @torch.no_grad()
     def evaluate_energies(self, x: torch.Tensor, k: int = 0, names: tuple[str, ...] | None = None) -> dict[str, torch.Tensor]:
