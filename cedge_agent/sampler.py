@@ -265,8 +265,9 @@ class GuidedSampler:
                 torch.is_grad_enabled(), torch.is_autocast_enabled(self.device.type), torch.get_default_dtype(),
                 torch.are_deterministic_algorithms_enabled())
 
-    def _compiled_step(self, *args: Any) -> torch.Tensor:
-        """The compiled step; if compilation fails, warn once and sample eagerly from then on.
+    def _compiled_step(self, key: tuple, *args: Any) -> torch.Tensor:
+        """The compiled step on ``args`` (those of :meth:`_step`); if compilation fails, warn once and
+        sample eagerly from then on. ``key``: :meth:`_graph_key` of the call's batch and guide flag.
 
         A graph that has already run for the same key skips dynamo's guard evaluation (about 1,300
         guards over the networks' modules and parameters, ~0.5 ms per step: a tenth of a HalfCheetah
@@ -276,7 +277,6 @@ class GuidedSampler:
         """
         if self._step_fn is None:  # an earlier step of this call already fell back
             return self._step(*args)
-        key = self._graph_key(args[0], args[6], args[7])
         if key in self._warm_graphs:
             try:
                 with torch.compiler.set_stance("default", skip_guard_eval_unsafe=True):
@@ -369,10 +369,12 @@ class GuidedSampler:
             # compiled: the step's scalars travel as one tensor (no recompilation per step; one graph
             # for guided and one for unguided steps)
             zeros = torch.zeros((n, H, C), device=dev)
+            keys = {guide: self._graph_key(x, first_obs, guide) for guide in (False, True)}  # once per call
             for k in self.steps:
                 noise = randn() if k > 1 else zeros
-                x = self._compiled_step(x, self._levels[k], known_ch, free, self._coef_t[k], noise, first_obs,
-                                        k in self.guided_steps)
+                guide = k in self.guided_steps
+                x = self._compiled_step(keys[guide], x, self._levels[k], known_ch, free, self._coef_t[k], noise,
+                                        first_obs, guide)
         if self.rollout_model is not None:
             x = self._rollout(x)
         out = SampleOutput(x)
