@@ -655,10 +655,13 @@ class Pipeline:
         from cedge_agent.rewards import RewardModel
         from cedge_agent.synthetic import generate_synthetic, sampler_fns
 
-        source, _ = self.datasets()
+        source, target = self.datasets()
         reward_model = RewardModel.load(os.path.join(self.path("reward"), "reward_model.pt"), device=self.device)
+        where = self.config.synthetic.start_states
+        starts = (None if where == "noise" else np.asarray(target["observations"]) if where == "target"
+                  else np.concatenate([np.asarray(source["observations"]), np.asarray(target["observations"])]))
         fns = sampler_fns(self.prior(), self.energies(), self.config.cedge.guidance,
-                          first_stage=self.config.synthetic.first_stage)
+                          first_stage=self.config.synthetic.first_stage, start_states=starts)
         out_path = self.path("synthetic", "synthetic.hdf5")
         os.makedirs(os.path.dirname(out_path), exist_ok=True)
         _, metadata = generate_synthetic(

@@ -215,6 +215,9 @@ def dynamics_error(task: str, transitions: Mapping[str, np.ndarray], max_transit
 # --------------------------------------------------------------------------------------------------
 
 
+START_STATES = ("noise", "target", "source+target")
+
+
 @dataclass(frozen=True)
 class SyntheticConfig:
     """Generation and filtering settings (paper values by default)."""
@@ -226,6 +229,10 @@ class SyntheticConfig:
     # stage 1's energy: "domain" (E1, the paper's) or "dynamics" (E4, the target dynamics model's
     # residual; needs energies trained with energy.dynamics)
     first_stage: str = "domain"
+    # where segments start: "noise" (the paper's: unconditioned, the whole segment generated) or
+    # first states inpainted from real data, "target" or "source+target" (drawn uniformly per
+    # segment): generation then branches from the states the target world and its data visit
+    start_states: str = "noise"
     quality_transitions: int = 2000  # transitions per group checked against the true simulator
     unguided_segments: int = 2048  # segments sampled without guidance, for the quality report only
     seed: int = 0
@@ -237,6 +244,7 @@ class SyntheticConfig:
             "keep_domain": 0 < self.keep_domain <= 1, "keep_return": 0 < self.keep_return <= 1,
             "quality_transitions": self.quality_transitions >= 0, "unguided_segments": self.unguided_segments >= 0,
             "first_stage": self.first_stage in ("domain", "dynamics"),
+            "start_states": self.start_states in START_STATES,
         }.items() if not ok]
         if bad:
             raise ValueError(f"SyntheticConfig: invalid {', '.join(f'{k}={getattr(self, k)!r}' for k in bad)}")
@@ -432,12 +440,15 @@ class SamplerFns:
 def sampler_fns(
     prior: Any, energies: Any, guidance: Any = None, energy_batch: int = 8192,
     action_low: float | np.ndarray = -1.0, action_high: float | np.ndarray = 1.0, first_stage: str = "domain",
+    start_states: np.ndarray | None = None,
 ) -> SamplerFns:
     """Wrap a trained `TrajectoryPrior` and `EnergySet` (issue 4) for generation.
 
-    Sampling is unconditioned (no first-state inpainting): every segment starts from Gaussian
-    noise at the guidance temperature, guided by the enabled energy terms of `guidance`
-    (a GuidanceConfig; default: all three). Segments come back in env scale: observations
+    Without ``start_states`` sampling is unconditioned (no first-state inpainting): every segment
+    starts from Gaussian noise at the guidance temperature, guided by the enabled energy terms of
+    `guidance` (a GuidanceConfig; default: all three). With ``start_states`` (M, obs_dim), env-scale
+    observations, each segment's first state is one of them, drawn uniformly with the call's seed,
+    and inpainted; the unguided sampler of the quality report draws the same ones. Segments come back in env scale: observations
     unnormalized with the prior's normalizer, actions as sampled (the prior's action scale, i.e.
     the env's), clipped to [action_low, action_high] ([-1, 1] for every robot here). `energy` evaluates E1 (domain)
     and E2 (return, = -J) at noise level 0 on the normalized clean segments, in chunks; with
@@ -466,10 +477,21 @@ def sampler_fns(
         act = torch.maximum(torch.minimum(x[..., od:].float(), high), low).cpu().numpy().astype(np.float32)
         return obs, act
 
+    pool = None
+    if start_states is not None:
+        pool = np.asarray(start_states, np.float32)
+        if pool.ndim != 2 or pool.shape[0] < 1 or pool.shape[1] != od or not np.isfinite(pool).all():
+            raise ValueError(f"start_states must be finite observations of shape (M >= 1, {od}), "
+                             f"got shape {pool.shape}; pass the target (or source + target) observations")
+
     def make_sample(sampler: GuidedSampler) -> SampleFn:
         def sample(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
             gen = torch.Generator(device=prior.device).manual_seed(int(seed))
-            return to_env(sampler.sample(n, generator=gen).trajectories)
+            if pool is None:
+                return to_env(sampler.sample(n, generator=gen).trajectories)
+            rows = np.random.default_rng(int(seed)).integers(len(pool), size=n)
+            first = norm.normalize(torch.as_tensor(pool[rows], device=prior.device))
+            return to_env(sampler.sample(first_obs=first, generator=gen).trajectories)
 
         return sample
 

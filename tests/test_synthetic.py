@@ -136,6 +136,12 @@ def test_generation_pipeline_writes_dataset_with_quality(tmp_path):
     assert back["timeouts"].sum() == meta["stats"]["n_segments_kept"]  # one short episode per segment
 
 
+def test_start_states_must_be_a_known_choice():
+    assert SyntheticConfig(start_states="target").start_states == "target"
+    with pytest.raises(ValueError, match="start_states='goal'"):
+        SyntheticConfig(start_states="goal")
+
+
 def test_smoke_generation_with_the_cedge_sampler(tmp_path):
     """A real (smoke-trained) prior + energies through sampler_fns -> generate_synthetic -> file."""
     import torch
@@ -171,6 +177,19 @@ def test_smoke_generation_with_the_cedge_sampler(tmp_path):
         np.testing.assert_array_equal(o1, o2)
         with pytest.raises(ValueError, match="cedge.energy.dynamics=true"):
             sampler_fns(prior, es, cfg.guidance, first_stage="dynamics")
+        # first states drawn from a pool of real ones: each segment starts at one of them (to the
+        # normalizer's round trip), the same ones for the same seed, guided and unguided alike
+        pool = np.asarray(trg["observations"][:7])
+        starts = sampler_fns(prior, es, cfg.guidance, start_states=pool)
+        so, sa = starts.sample(12, 5)
+        gap = np.abs(so[:, None, 0] - pool[None]).max(-1)  # (segment, pool row)
+        assert gap.min(1).max() < 1e-4 and len(set(gap.argmin(1))) > 1
+        np.testing.assert_array_equal(so, starts.sample(12, 5)[0])
+        uo, _ = starts.unguided_sample(12, 5)
+        np.testing.assert_allclose(uo[:, 0], so[:, 0], atol=1e-6)
+        assert np.abs(o1[:, None, 0] - pool[None]).max(-1).min() > 1e-2  # unconditioned: not the pool's
+        with pytest.raises(ValueError, match="start_states must be"):
+            sampler_fns(prior, es, cfg.guidance, start_states=pool[:, :5])
         # with a dynamics model, stage 1 ranks by E4 and the pull guides the samples
         import dataclasses
 
