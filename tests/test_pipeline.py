@@ -10,6 +10,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 import torch
 
@@ -70,6 +71,30 @@ def test_every_method_trains_every_stage_and_evaluates(workspace, method):
     if method == "diffuser":
         # Diffuser's prior is trained on source + target: a different cache entry than CEDGE's.
         assert "source_target" in record["stages"]["prior"]["outputs"]["dir"]
+
+
+@pytest.mark.parametrize("start_states", ["target", "source+target"])
+def test_synthetic_segments_start_at_the_chosen_datas_states(workspace, start_states):
+    from cedge_agent.pipeline import RunSpec, _load_datasets, resolve_config
+    from odrl_envs.datasets.hdf5io import read_dataset
+
+    run_dir, record = _train(workspace, "cedge-policy", "--no-eval", "--set", f"synthetic.start_states={start_states}",
+                             run_name=f"policy-start-{start_states.replace('+', '_')}")
+    syn = read_dataset(str(run_dir / record["stages"]["synthetic"]["outputs"]["path"]))  # relative to the run
+    h = syn.metadata["stats"]["horizon"]
+    firsts = np.asarray(syn["observations"])[:: h - 1]  # HalfCheetah never terminates: H - 1 transitions per segment
+    spec = RunSpec(task=TASK, method="cedge-policy", preset="smoke")
+    source, target = _load_datasets(spec, resolve_config(spec))
+
+    def nearest(pool):
+        return np.abs(firsts[:, None] - np.asarray(pool["observations"])[None]).max(-1).min(1)
+
+    in_target, in_source = nearest(target) < 1e-4, nearest(source) < 1e-4
+    assert (in_target | in_source).all()
+    if start_states == "target":
+        assert in_target.all()
+    else:  # the smoke preset's source data outnumber its target data 3 to 1
+        assert in_source.any()
 
 
 def test_quickstart_runs_the_policy_beside_the_planner_on_shared_energies(workspace, capsys):
