@@ -392,10 +392,16 @@ def uses_dynamics_model(spec: RunSpec, config: PipelineConfig) -> bool:
     return pull or (spec.method == "cedge-policy" and config.synthetic.first_stage == "dynamics")
 
 
+#: run-label marks of synthetic segments that start at real states (none for the paper's noise)
+START_STATE_MARKS = {"noise": "", "target": "+target-starts", "source+target": "+data-starts"}
+
+
 def run_label(spec: RunSpec, config: PipelineConfig) -> str:
-    """The spec's label, marked "+dyn" where the run uses the target dynamics model, so reports never
-    pool runs with and without it."""
-    return spec.label + ("+dyn" if uses_dynamics_model(spec, config) else "")
+    """The spec's label, marked "+dyn" where the run uses the target dynamics model and
+    "+target-starts" / "+data-starts" where its synthetic segments start at real states, so reports
+    never pool runs made with and without these additions to the paper's method."""
+    starts = START_STATE_MARKS[config.synthetic.start_states] if spec.method == "cedge-policy" else ""
+    return spec.label + ("+dyn" if uses_dynamics_model(spec, config) else "") + starts
 
 
 def _without_dynamics(config: PipelineConfig) -> PipelineConfig:

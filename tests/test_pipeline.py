@@ -314,6 +314,19 @@ def test_a_run_is_identified_by_the_config_sections_its_stages_read(tmp_path):
     assert run_identity("iql", record["config"], defaults)["data"]["target_quality"] == "medium"
 
 
+def test_start_states_mark_the_policys_label_and_run_dir_only():
+    from cedge_agent.pipeline import RunSpec, resolve_config, run_label
+
+    policy = RunSpec(task="HalfCheetah-gravity-0.5", method="cedge-policy", preset="smoke")
+    assert run_label(policy, resolve_config(policy, ["synthetic.start_states=noise"])) == "cedge-policy"
+    data = resolve_config(policy, ["synthetic.start_states=source+target"])
+    assert run_label(policy, data) == "cedge-policy+data-starts"
+    assert policy.default_run_dir("runs", run_label(policy, data)).endswith("cedge-policy_data-starts-smoke-seed0")
+    assert run_label(policy, resolve_config(policy, ["synthetic.start_states=target"])) == "cedge-policy+target-starts"
+    planner = RunSpec(task="HalfCheetah-gravity-0.5", method="cedge-planner", preset="smoke")
+    assert run_label(planner, resolve_config(planner, ["synthetic.start_states=target"])) == "cedge-planner"
+
+
 def test_dynamics_pull_marks_the_label_and_run_dir_and_the_none_ablation_turns_it_off():
     from cedge_agent.pipeline import RunSpec, resolve_config, run_label
 
