@@ -157,7 +157,10 @@ def preset_config(preset: str, task: str, seed: int = 0, device: str = "cpu") ->
             data=DataConfig(source_transitions=200_000),
             cedge=cedge,
             reward=RewardConfig(steps=5_000, log_every=500, checkpoint_every=2_500, seed=seed),
-            synthetic=SyntheticConfig(budget_transitions=200_000, first_stage="dynamics", seed=seed),
+            # segments start at source + target states: unconditioned segments gather on the prior's
+            # mode, and policies trained on them flipped (docs/RESULTS.md, stop 32)
+            synthetic=SyntheticConfig(budget_transitions=200_000, first_stage="dynamics", start_states="source+target",
+                                      seed=seed),
             iql=dataclasses.replace(IQLConfig(), max_steps=30_000, seed=seed, **_iql_intervals(30_000, 6)),
             td3bc=TD3BCConfig(max_steps=30_000, seed=seed, **_iql_intervals(30_000, 6)),
             dara=DARAConfig(steps=5_000, ckpt_every=1_000, seed=seed),

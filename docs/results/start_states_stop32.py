@@ -17,6 +17,7 @@ ROOTS = [os.path.join(HERE, d, "HalfCheetah-gravity-0.5") for d in
           "runs")]
 VARIANTS = {"noise (paper)": "cedge-policy_dyn-cpu-seed{}", "target": "cedge-policy_dyn_starttarget-cpu-seed{}",
             "source+target": "cedge-policy_dyn_startdata-cpu-seed{}",
+            "source+target, 1M generated": "cedge-policy_dyn_startdata_1M-cpu-seed{}",
             "IQL source + target": "iql-source_target-cpu-seed{}"}
 
 
@@ -57,7 +58,7 @@ for name, by_seed in table.items():
     if len(m):
         print(f"{name}: seeds {sorted(by_seed)}, mean {m.mean():.2f} ± {m.std(ddof=1) if len(m) > 1 else 0:.2f} (std over seeds)")
 base, iql = table["noise (paper)"], table["IQL source + target"]
-for name in ("target", "source+target"):
+for name in ("target", "source+target", "source+target, 1M generated"):
     for ref_name, ref in (("noise (paper)", base), ("IQL source + target", iql)):
         paired = [s for s in table[name] if s in ref]
         if paired:
