@@ -94,7 +94,7 @@ def test_synthetic_segments_start_at_the_chosen_datas_states(workspace, start_st
     if start_states == "target":
         assert in_target.all()
     else:  # the smoke preset's source data outnumber its target data 3 to 1
-        assert in_source.any()
+        assert in_source.any() and in_target.any()  # both pools drawn from (deterministic: seed 0)
 
 
 def test_quickstart_runs_the_policy_beside_the_planner_on_shared_energies(workspace, capsys):

@@ -5,54 +5,15 @@ beside IQL on source + target: HalfCheetah-gravity-0.5, cpu preset, the AMD AVX-
 
     python3 docs/results/energy_recipe_stop31.py
 """
-import json
-import os
-
 import numpy as np
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-ROOTS = [os.path.join(HERE, d, "HalfCheetah-gravity-0.5") for d in
-         ("runs_avx512amd_stop31", "runs_avx512amd_stop30", "runs_avx512amd_stop29", "runs")]
+from seed_table import print_seed_table, roots  # this directory's shared table
+
 RECIPES = {"plain": "cedge-policy_dyn-cpu-seed{}", "large batch, short dynamics": "cedge-policy_dyn_fastenergies-cpu-seed{}",
            "large batch, plain dynamics": "cedge-policy_dyn_bigbatch_dynplain-cpu-seed{}",
            "IQL source + target": "iql-source_target-cpu-seed{}"}
 
-
-def run_dir(run: str) -> str | None:
-    return next((os.path.join(r, run) for r in ROOTS if os.path.isfile(os.path.join(r, run, "eval30", "results.json"))), None)
-
-
-def episodes(path: str) -> np.ndarray:
-    out = []
-    for e in ("eval", "eval30"):
-        with open(os.path.join(path, e, "results.json")) as f:
-            out += [x for row in json.load(f)["normalized_scores"] for x in row]
-    return np.array(out)
-
-
-def filtered_rmse(path: str) -> str:
-    with open(os.path.join(path, "run.json")) as f:
-        q = json.load(f)["stages"].get("synthetic", {}).get("outputs", {}).get("quality")
-    return f"{q['guided_filtered_dynamics_rmse']:.3f}" if q else ""
-
-
-print(f"{'seed':>4} " + " ".join(f"{name:>28}" for name in RECIPES))
-table: dict[str, dict[int, np.ndarray]] = {name: {} for name in RECIPES}
-for seed in range(5):
-    cells = []
-    for name, pattern in RECIPES.items():
-        path = run_dir(pattern.format(seed))
-        if path is None:
-            cells.append(f"{'-':>28}")
-            continue
-        a = table[name][seed] = episodes(path)
-        rmse = filtered_rmse(path)
-        cells.append(f"{f'{a.mean():.2f} ± {a.std(ddof=1) / np.sqrt(len(a)):.2f} ({(a < 40).sum()} < 40)' + (f' {rmse}' if rmse else ''):>28}")
-    print(f"{seed:>4} " + " ".join(cells))
-print("per cell: mean ± standard error over 40 episodes, (episodes below 40), guided + filtered target-dynamics RMSE")
-for name, by_seed in table.items():
-    m = np.array([a.mean() for a in by_seed.values()])
-    print(f"{name}: seeds {sorted(by_seed)}, mean {m.mean():.2f} ± {m.std(ddof=1) if len(m) > 1 else 0:.2f} (std over seeds)")
+table = print_seed_table(RECIPES, roots("runs_avx512amd_stop31", "runs_avx512amd_stop30", "runs_avx512amd_stop29", "runs"))
 paired = [s for s in table["plain"] if s in table["large batch, plain dynamics"]]
 if paired:
     d = [table["large batch, plain dynamics"][s].mean() - table["plain"][s].mean() for s in paired]
