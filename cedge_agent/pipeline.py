@@ -397,14 +397,19 @@ def uses_dynamics_model(spec: RunSpec, config: PipelineConfig) -> bool:
 
 #: run-label marks of synthetic segments that start at real states (none for the paper's noise)
 START_STATE_MARKS = {"noise": "", "target": "+target-starts", "source+target": "+data-starts"}
+#: run-label marks of CEDGE-Policy's downstream datasets (none for the paper's synthetic + target)
+DOWNSTREAM_MARKS = {"synthetic+target": "", "synthetic+source+target": "+source"}
 
 
 def run_label(spec: RunSpec, config: PipelineConfig) -> str:
-    """The spec's label, marked "+dyn" where the run uses the target dynamics model and
-    "+target-starts" / "+data-starts" where its synthetic segments start at real states, so reports
-    never pool runs made with and without these additions to the paper's method."""
-    starts = START_STATE_MARKS[config.synthetic.start_states] if spec.method == "cedge-policy" else ""
-    return spec.label + ("+dyn" if uses_dynamics_model(spec, config) else "") + starts
+    """The spec's label, marked "+dyn" where the run uses the target dynamics model,
+    "+target-starts" / "+data-starts" where its synthetic segments start at real states and "+source"
+    where its IQL also trains on the source data, so reports never pool runs made with and without
+    these additions to the paper's method."""
+    policy = spec.method == "cedge-policy"
+    starts = START_STATE_MARKS[config.synthetic.start_states] if policy else ""
+    downstream = DOWNSTREAM_MARKS[config.synthetic.downstream] if policy else ""
+    return spec.label + ("+dyn" if uses_dynamics_model(spec, config) else "") + starts + downstream
 
 
 def _without_dynamics(config: PipelineConfig) -> PipelineConfig:
@@ -692,6 +697,8 @@ class Pipeline:
         if self.spec.method == "cedge-policy":
             synthetic = datasets.read_dataset(self.run.outputs("synthetic")["path"], task=self.spec.task)
             train_sets, names = [synthetic, target], ["synthetic", "target"]
+            if self.config.synthetic.downstream == "synthetic+source+target":
+                train_sets, names = [synthetic, source, target], ["synthetic", "source", "target"]
         elif self.spec.method == "dara":
             from cedge_agent.baselines.dara import augment_rewards, load_classifiers
 

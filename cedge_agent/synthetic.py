@@ -216,6 +216,10 @@ def dynamics_error(task: str, transitions: Mapping[str, np.ndarray], max_transit
 
 
 START_STATES = ("noise", "target", "source+target")
+#: what CEDGE-Policy's IQL trains on, one batch of `iql.batch_size` per dataset: the paper's
+#: synthetic + target, or the source data beside them as well (the generated data then add to the
+#: real data instead of replacing the source data)
+DOWNSTREAM = ("synthetic+target", "synthetic+source+target")
 
 
 @dataclass(frozen=True)
@@ -233,6 +237,7 @@ class SyntheticConfig:
     # first states inpainted from real data, "target" or "source+target" (drawn uniformly per
     # segment): generation then branches from the states the target world and its data visit
     start_states: str = "noise"
+    downstream: str = "synthetic+target"  # IQL's datasets (DOWNSTREAM); the paper's D_syn u D_trg
     quality_transitions: int = 2000  # transitions per group checked against the true simulator
     unguided_segments: int = 2048  # segments sampled without guidance, for the quality report only
     seed: int = 0
@@ -245,6 +250,7 @@ class SyntheticConfig:
             "quality_transitions": self.quality_transitions >= 0, "unguided_segments": self.unguided_segments >= 0,
             "first_stage": self.first_stage in ("domain", "dynamics"),
             "start_states": self.start_states in START_STATES,
+            "downstream": self.downstream in DOWNSTREAM,
         }.items() if not ok]
         if bad:
             raise ValueError(f"SyntheticConfig: invalid {', '.join(f'{k}={getattr(self, k)!r}' for k in bad)}")

@@ -97,6 +97,24 @@ def test_synthetic_segments_start_at_the_chosen_datas_states(workspace, start_st
         assert in_source.any() and in_target.any()  # both pools drawn from (deterministic: seed 0)
 
 
+def test_downstream_with_source_trains_iql_on_synthetic_source_and_target(workspace):
+    from cedge_agent.offline_rl import dataset_fingerprint
+    from cedge_agent.pipeline import RunSpec, _load_datasets, resolve_config
+    from odrl_envs.datasets.hdf5io import read_dataset
+
+    run_dir, record = _train(workspace, "cedge-policy", "--no-eval", "--set", "synthetic.downstream=synthetic+source+target",
+                             run_name="policy-downstream-source")
+    syn = read_dataset(str(run_dir / record["stages"]["synthetic"]["outputs"]["path"]))
+    spec = RunSpec(task=TASK, method="cedge-policy", preset="smoke")
+    source, target = _load_datasets(spec, resolve_config(spec))
+    with open(run_dir / "iql" / "config.json") as f:
+        meta = json.load(f)
+    assert meta["dataset_names"] == ["synthetic", "source", "target"]
+    assert meta["dataset_sizes"] == [len(d["observations"]) for d in (syn, source, target)]
+    assert meta["data_sha256"] == dataset_fingerprint([syn, source, target])
+    assert record["label"].endswith("+source")
+
+
 def test_quickstart_runs_the_policy_beside_the_planner_on_shared_energies(workspace, capsys):
     runs, cache = workspace / "qs-runs", workspace / "qs-priors"
     argv = ["--quickstart", "--preset", "smoke", "--threads", "2", "--runs-root", str(runs), "--prior-cache", str(cache)]
@@ -325,6 +343,12 @@ def test_start_states_mark_the_policys_label_and_run_dir_only():
     assert run_label(policy, resolve_config(policy, ["synthetic.start_states=target"])) == "cedge-policy+target-starts"
     planner = RunSpec(task="HalfCheetah-gravity-0.5", method="cedge-planner", preset="smoke")
     assert run_label(planner, resolve_config(planner, ["synthetic.start_states=target"])) == "cedge-planner"
+    both = resolve_config(policy, ["synthetic.start_states=source+target", "synthetic.downstream=synthetic+source+target"])
+    assert run_label(policy, both) == "cedge-policy+data-starts+source"
+    assert policy.default_run_dir("runs", run_label(policy, both)).endswith("cedge-policy_data-starts_source-smoke-seed0")
+    assert run_label(planner, resolve_config(planner, ["synthetic.downstream=synthetic+source+target"])) == "cedge-planner"
+    with pytest.raises(ValueError, match="downstream"):
+        resolve_config(policy, ["synthetic.downstream=source"])
 
 
 def test_dynamics_pull_marks_the_label_and_run_dir_and_the_none_ablation_turns_it_off():
