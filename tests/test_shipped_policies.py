@@ -69,17 +69,25 @@ def _fingerprint(model) -> str:
 
 
 # AMD EPYC (AVX2 and AVX-512): fingerprint, first evaluation episode's return (seed 10,000)
-AMD_REPLAYS = {"HalfCheetah": ("0915acd6899903d4", 4658.633724056135), "Hopper": ("7a902de26025c344", 2872.7941840767066),
+AMD_REPLAYS = {"HalfCheetah": ("0915acd6899903d4", 4658.633724056135), "Hopper": ("8f66b02f9c5873aa", 1156.37750080599),
                "Walker2d": ("499adc7b4f47bd28", 2173.9596114679607), "Ant": ("c4e0785e0c5609ff", 4226.984004304688)}
 AMD_HALFCHEETAH_EVAL_MEAN = 4711.836054867572  # its 5 recorded evaluation seeds' mean return there
 RECORDED = _cpu_vendor() == "GenuineIntel" and ISA == "AVX512"
+# Hopper's policy (selected by its data) was trained and recorded on the AVX-512 AMD EPYC: its
+# recording is its AMD replay, and no Intel recording exists.
+RECORDED_ON_AMD = {"Hopper"}
 
 
 def _family(robot: str, model) -> str:
     """'recorded' (the recording's kernels), 'amd' (the AMD family above) or 'other'."""
     if _fingerprint(model) == AMD_REPLAYS[robot][0]:
         return "amd"
-    return "recorded" if RECORDED else "other"
+    return "recorded" if RECORDED and robot not in RECORDED_ON_AMD else "other"
+
+
+def test_policies_recorded_on_amd_replay_their_recording_there():
+    for robot in RECORDED_ON_AMD:
+        assert AMD_REPLAYS[robot][1] == _info(robot)["eval_returns"][0]
 
 
 @pytest.mark.parametrize("robot", ROBOTS)
@@ -106,10 +114,9 @@ def test_shipped_policy_reproduces_its_first_recorded_evaluation(robot):
         assert first_episode() == ret
 
 
-# A known gap, measured with `data_score` (and on the cpu preset's 200,000-transition store file):
-# Hopper's data score 54.7 (55.4), above D4RL's 44.3 + 8. Strict: the mark must go when a
-# policy that meets the band ships.
-_OUTSIDE_D4RL = {"Hopper": "data score 54.7, above D4RL's 44.3 by more than 8"}
+# Hopper's data score 46.2 on the AMD EPYC it was selected on (D4RL 44.3). Strict marks: each must go
+# when a policy that meets the band ships.
+_OUTSIDE_D4RL: dict[str, str] = {}
 if not RECORDED:
     # The same policies' 50,000 transitions collected with other kernels (AMD EPYC, see above): another
     # sample of their data, which lands just past the band's top (62.1 + 8, 80.3 + 8).
