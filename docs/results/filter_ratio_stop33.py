@@ -3,7 +3,8 @@ datasets: CEDGE-Policy keeping (keep_domain, keep_return) = the paper's (0.1, 0.
 every generated transition (1.0, 1.0), and the last also with the source data as a third IQL
 dataset (`synthetic.downstream=synthetic+source+target`), beside IQL on source + target.
 HalfCheetah-gravity-0.5, cpu preset, the AMD AVX-512 machine, 40 episodes per run (eval/ seed 0 +
-eval30/ seeds 1-3), each seed on its own prior (a variant reuses that seed's prior and energies).
+eval30/ seeds 1-3), each seed on its own prior (a variant reuses that seed's prior and energies);
+then the same for HalfCheetah-friction-0.1, seed 3.
 
     python3 docs/results/filter_ratio_stop33.py
 """
@@ -27,3 +28,9 @@ for name in ("data starts, (0.5, 1.0)", "data starts, (1.0, 1.0)", "(1.0, 1.0) +
         if paired:
             d = [table[name][s].mean() - table[ref_name][s].mean() for s in paired]
             print(f"{name} - {ref_name}, paired seeds {paired}: {np.mean(d):+.2f} ({', '.join(f'{x:+.2f}' for x in d)})")
+
+print("\nHalfCheetah-friction-0.1")
+F01 = {k: VARIANTS[k] for k in ("data starts, (0.1, 0.5)", "data starts, (1.0, 1.0)", "IQL source + target")}
+f01 = print_seed_table(F01, roots("runs_avx512amd_stop33", task="HalfCheetah-friction-0.1"), seeds=(3,), low=5)
+d = f01["data starts, (1.0, 1.0)"][3].mean() - f01["data starts, (0.1, 0.5)"][3].mean()
+print(f"data starts, (1.0, 1.0) - data starts, (0.1, 0.5), seed 3: {d:+.2f}")

@@ -9,8 +9,8 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 
-def roots(*folders: str) -> list[str]:
-    return [os.path.join(HERE, d, "HalfCheetah-gravity-0.5") for d in folders]
+def roots(*folders: str, task: str = "HalfCheetah-gravity-0.5") -> list[str]:
+    return [os.path.join(HERE, d, task) for d in folders]
 
 
 def run_dir(roots: list[str], run: str) -> str | None:
@@ -31,8 +31,9 @@ def filtered_rmse(path: str) -> str:
     return f"{q['guided_filtered_dynamics_rmse']:.3f}" if q else ""
 
 
-def print_seed_table(variants: dict[str, str], roots: list[str], seeds=range(5)) -> dict[str, dict[int, np.ndarray]]:
-    """Print one row per seed and one line per variant; return {variant: {seed: episodes}}."""
+def print_seed_table(variants: dict[str, str], roots: list[str], seeds=range(5), low: float = 40) -> dict[str, dict[int, np.ndarray]]:
+    """Print one row per seed and one line per variant (counting the episodes below `low`); return
+    {variant: {seed: episodes}}."""
     print(f"{'seed':>4} " + " ".join(f"{name:>28}" for name in variants))
     table: dict[str, dict[int, np.ndarray]] = {name: {} for name in variants}
     for seed in seeds:
@@ -44,9 +45,9 @@ def print_seed_table(variants: dict[str, str], roots: list[str], seeds=range(5))
                 continue
             a = table[name][seed] = episodes(path)
             rmse = filtered_rmse(path)
-            cells.append(f"{f'{a.mean():.2f} ± {a.std(ddof=1) / np.sqrt(len(a)):.2f} ({(a < 40).sum()} < 40)' + (f' {rmse}' if rmse else ''):>28}")
+            cells.append(f"{f'{a.mean():.2f} ± {a.std(ddof=1) / np.sqrt(len(a)):.2f} ({(a < low).sum()} < {low:g})' + (f' {rmse}' if rmse else ''):>28}")
         print(f"{seed:>4} " + " ".join(cells))
-    print("per cell: mean ± standard error over 40 episodes, (episodes below 40), guided + filtered target-dynamics RMSE")
+    print(f"per cell: mean ± standard error over 40 episodes, (episodes below {low:g}), guided + filtered target-dynamics RMSE")
     for name, by_seed in table.items():
         m = np.array([a.mean() for a in by_seed.values()])
         if len(m):
