@@ -128,6 +128,13 @@ class PipelineConfig:
 # presets and overrides
 
 
+#: the cpu preset's synthetic filter per robot where its dev tasks chose another than the paper's
+#: (keep_domain 0.1, keep_return 0.5): on Hopper-gravity-0.5 the paper's ratios kept only the
+#: segments whose policy falls as the target data's does (13.8), every generated transition 37.8
+#: (docs/RESULTS.md, stop 33); HalfCheetah's two dev tasks disagreed, so it keeps the paper's.
+CPU_KEEP_RATIOS = {"Hopper": {"keep_domain": 1.0, "keep_return": 1.0}}
+
+
 def preset_config(preset: str, task: str, seed: int = 0, device: str = "cpu") -> PipelineConfig:
     """The resolved config of a preset for a task's robot, for runs on ``device`` (bfloat16 where it
     is native there, float32 where it is emulated: :mod:`cedge_agent.precision`).
@@ -160,7 +167,7 @@ def preset_config(preset: str, task: str, seed: int = 0, device: str = "cpu") ->
             # segments start at source + target states: unconditioned segments gather on the prior's
             # mode, and policies trained on them flipped (docs/RESULTS.md, stop 32)
             synthetic=SyntheticConfig(budget_transitions=200_000, first_stage="dynamics", start_states="source+target",
-                                      seed=seed),
+                                      **CPU_KEEP_RATIOS.get(cedge.robot, {}), seed=seed),
             iql=dataclasses.replace(IQLConfig(), max_steps=30_000, seed=seed, **_iql_intervals(30_000, 6)),
             td3bc=TD3BCConfig(max_steps=30_000, seed=seed, **_iql_intervals(30_000, 6)),
             dara=DARAConfig(steps=5_000, ckpt_every=1_000, seed=seed),

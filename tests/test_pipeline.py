@@ -332,6 +332,18 @@ def test_a_run_is_identified_by_the_config_sections_its_stages_read(tmp_path):
     assert run_identity("iql", record["config"], defaults)["data"]["target_quality"] == "medium"
 
 
+def test_cpu_preset_filters_synthetic_data_per_robot_and_paper_keeps_the_papers_ratios():
+    from cedge_agent.pipeline import preset_config
+
+    def ratios(preset, task):
+        synthetic = preset_config(preset, task).synthetic
+        return synthetic.keep_domain, synthetic.keep_return
+
+    assert ratios("cpu", "Hopper-gravity-0.5") == ratios("cpu", "Hopper-friction-2.0") == (1.0, 1.0)
+    assert ratios("cpu", "HalfCheetah-gravity-0.5") == ratios("cpu", "Walker2d-gravity-0.5") == (0.1, 0.5)
+    assert ratios("paper", "Hopper-gravity-0.5") == (0.1, 0.5)
+
+
 def test_start_states_mark_the_policys_label_and_run_dir_only():
     from cedge_agent.pipeline import RunSpec, resolve_config, run_label
 
