@@ -129,8 +129,8 @@ class PipelineConfig:
 
 
 #: the cpu preset's synthetic filter per robot where its dev tasks chose another than the paper's
-#: (keep_domain 0.1, keep_return 0.5): on Hopper-gravity-0.5 the paper's ratios kept only the
-#: segments whose policy falls as the target data's does (13.8), every generated transition 37.8
+#: (keep_domain 0.1, keep_return 0.5): on Hopper-gravity-0.5 CEDGE-Policy scored 13.8 with the
+#: paper's ratios (as IQL on the target data alone), 37.8 keeping every generated transition
 #: (docs/RESULTS.md, stop 33); HalfCheetah's two dev tasks disagreed, so it keeps the paper's.
 CPU_KEEP_RATIOS = {"Hopper": {"keep_domain": 1.0, "keep_return": 1.0}}
 
