@@ -703,9 +703,8 @@ class Pipeline:
         source, target = self.datasets()
         if self.spec.method == "cedge-policy":
             synthetic = datasets.read_dataset(self.run.outputs("synthetic")["path"], task=self.spec.task)
-            train_sets, names = [synthetic, target], ["synthetic", "target"]
-            if self.config.synthetic.downstream == "synthetic+source+target":
-                train_sets, names = [synthetic, source, target], ["synthetic", "source", "target"]
+            names = self.config.synthetic.downstream.split("+")  # DOWNSTREAM's values name the datasets
+            train_sets = [{"synthetic": synthetic, "source": source, "target": target}[n] for n in names]
         elif self.spec.method == "dara":
             from cedge_agent.baselines.dara import augment_rewards, load_classifiers
 

@@ -1,4 +1,4 @@
-"""The per-seed table of CEDGE-Policy variants that the stop-31 and stop-32 result scripts print:
+"""The per-seed table of CEDGE-Policy variants that the stop-31 to stop-33 result scripts print:
 each run's 40 episodes (eval/ seed 0 + eval30/ seeds 1-3), looked up in the committed record
 folders of this directory."""
 import json
