@@ -9,7 +9,8 @@ noise (`prior_error_breakdown.py --levels`), and a schedule ending at lower nois
 because it must rebuild every entry, the ones the noise barely touched included. With the skip
 connection of EDM's preconditioning (sigma_data = 1; in the variance-preserving schedule that is
 v-prediction), the estimate is sqrt(abar_k) x_k - sqrt(1 - abar_k) F(x_k): at low noise it is
-the input plus a small correction, so its error shrinks with the noise.
+the input plus a small correction. Measured on HalfCheetah (docs/RESULTS.md, stop 34): the one-shot
+estimate and the first action get more precise, the sampling chain's segments far less physical.
 
 Trains the cpu preset's recipe (its batch, learning-rate schedule, EMA, first-action weight, the
 x0-space loss) from the same seed in both parameterizations for ``--steps`` steps each, and prints
