@@ -25,6 +25,7 @@ import argparse
 import numpy as np
 import torch
 
+from cedge_agent import diffusion
 from cedge_agent.config import GuidanceConfig
 from cedge_agent.data import SegmentDataset, unnormalize_trajectories
 from cedge_agent.diffusion import TrajectoryPrior, first_state_mask
@@ -83,6 +84,21 @@ def segments_error(prior: TrajectoryPrior, x: torch.Tensor, dyn: TrueDynamics) -
     err = dyn.transition_errors(obs[:, :-1].reshape(-1, od), act[:, :-1].reshape(-1, act.shape[2]),
                                 obs[:, 1:].reshape(-1, od))
     return float(err.rmse[err.exact].mean())
+
+
+def loss_at_levels(prior: TrajectoryPrior, x0: torch.Tensor, k: torch.Tensor, abar_k: torch.Tensor,
+                   gen: torch.Generator) -> torch.Tensor:
+    """The prior's training loss (``diffusion.prior_loss``: inpainting but for ``uncond_prob`` of the
+    rows, the first-action weight) at levels k (B,), integer or fractional, whose abar the caller gives."""
+    b = x0.shape[0]
+    noise = torch.randn(x0.shape, generator=gen)
+    cond = torch.rand(b, generator=gen) >= prior.config.uncond_prob
+    known, ch = first_state_mask(b, prior.horizon, prior.obs_dim, prior.transition_dim, cond, x0.device)
+    a = abar_k.to(x0.dtype)[:, None, None]
+    xk = torch.where(known, x0, a.sqrt() * x0 + (1 - a).sqrt() * noise)
+    pred = prior.denoise(xk, k.float(), ch).float()
+    weight = (~known).float() * diffusion._entry_weights(prior, x0.device)
+    return ((pred - x0).pow(2) * weight).sum() / weight.sum()
 
 
 @torch.no_grad()

@@ -24,13 +24,12 @@ import time
 import numpy as np
 import torch
 
-from cedge_agent import diffusion
 from cedge_agent.data import SegmentDataset
 from cedge_agent.diffusion import TrajectoryPrior, first_state_mask
 from cedge_agent.prior_quality import source_task
 from odrl_envs import datasets
 from odrl_envs.dynamics import TrueDynamics
-from prior_error_breakdown import segments_error
+from prior_error_breakdown import loss_at_levels, segments_error
 
 
 def abar_of(levels: torch.Tensor, n_timesteps: int, s: float) -> torch.Tensor:
@@ -110,13 +109,7 @@ def main() -> None:
                         torch.randint(1, pc.n_timesteps + 1, (b,), generator=gen).float())
         ab_k = abar_of(k, pc.n_timesteps, pc.cosine_s).float()
         ab_k = torch.where(k >= pc.n_timesteps, base.schedule().abar[pc.n_timesteps], ab_k)
-        noise = torch.randn(x0.shape, generator=gen)
-        cond = torch.rand(b, generator=gen) >= pc.uncond_prob
-        known, ch = first_state_mask(b, prior.horizon, prior.obs_dim, prior.transition_dim, cond, x0.device)
-        xk = torch.where(known, x0, ab_k.sqrt()[:, None, None] * x0 + (1 - ab_k).sqrt()[:, None, None] * noise)
-        pred = prior.denoise(xk, k, ch).float()
-        weight = (~known).float() * diffusion._entry_weights(prior, x0.device)
-        loss = ((pred - x0).pow(2) * weight).sum() / weight.sum()
+        loss = loss_at_levels(prior, x0, k, ab_k, gen)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

@@ -20,13 +20,12 @@ import time
 
 import torch
 
-from cedge_agent import diffusion
 from cedge_agent.data import SegmentDataset
 from cedge_agent.diffusion import TrajectoryPrior, first_state_mask
 from cedge_agent.prior_quality import PriorProbe, source_task
 from odrl_envs import datasets
 from odrl_envs.dynamics import TrueDynamics
-from prior_error_breakdown import segments_error
+from prior_error_breakdown import loss_at_levels, segments_error
 
 
 @torch.no_grad()
@@ -77,16 +76,9 @@ def main() -> None:
         t0 = time.perf_counter()
         for step in range(1, args.steps + 1):
             x0, _, _ = seg.sample_segments(args.batch or pc.batch_size, gen)
-            b = x0.shape[0]
-            k = torch.randint(1, kmax + 1, (b,), generator=gen)
-            noise = torch.randn(x0.shape, generator=gen)
-            cond = torch.rand(b, generator=gen) >= pc.uncond_prob
-            known, ch = first_state_mask(b, prior.horizon, prior.obs_dim, prior.transition_dim, cond, x0.device)
-            xk = torch.where(known, x0, sched.q_sample(x0, k, noise))
+            k = torch.randint(1, kmax + 1, (x0.shape[0],), generator=gen)
             with autocast:
-                pred = prior.denoise(xk, k.float(), ch).float()
-            weight = (~known).float() * diffusion._entry_weights(prior, x0.device)
-            loss = ((pred - x0).pow(2) * weight).sum() / weight.sum()
+                loss = loss_at_levels(prior, x0, k, sched.abar[k], gen)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
