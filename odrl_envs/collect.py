@@ -26,13 +26,19 @@ _THREADS = cli_int(1, 512)
 def _behaviour(args) -> int:
     import torch
 
-    from odrl_envs.datasets.behaviour import BehaviourConfig, train_behaviour, warm_start_config
+    from odrl_envs.datasets.behaviour import BehaviourConfig, default_export_dir, train_behaviour, warm_start_config
 
     torch.set_num_threads(args.threads)
+    if (args.robot is None) == (args.task is None):
+        raise ValueError("name either --robot R (a policy of the source world) or --task T (one of a target world), not both")
     if args.eval_episodes is not None and args.select != "data":
         raise ValueError("--eval-episodes sets the evaluations of --select data; add --select data or drop it")
-    if args.select == "data":
-        episodes = {} if args.eval_episodes is None else {"eval_episodes": args.eval_episodes}
+    episodes = {} if args.eval_episodes is None else {"eval_episodes": args.eval_episodes}
+    if args.task is not None:
+        if args.select != "data":
+            raise ValueError(f"--task {args.task}: a target-world policy is selected by its data's score; add --select data")
+        config = BehaviourConfig.matching_target_medium(args.task, seed=args.seed, max_timesteps=args.max_timesteps, **episodes)
+    elif args.select == "data":
         config = BehaviourConfig.matching_d4rl(args.robot, seed=args.seed, max_timesteps=args.max_timesteps, **episodes)
     else:
         config = BehaviourConfig(robot=args.robot, seed=args.seed, max_timesteps=args.max_timesteps)
@@ -40,13 +46,14 @@ def _behaviour(args) -> int:
         config = warm_start_config(config, args.init_from)
     mode = "-data" if args.select == "data" else ""  # the two selections are different runs
     mode += "-warm" if args.init_from else ""
-    run_dir = args.run_dir or os.path.join(".behaviour_runs", f"{args.robot}{mode}-seed{args.seed}")
-    record = train_behaviour(config, run_dir, export_dir=args.export_dir, init_dir=args.init_from)
+    name = config.world or config.robot
+    run_dir = args.run_dir or os.path.join(".behaviour_runs", f"{name}{mode}-seed{args.seed}")
+    export_dir = args.export_dir or default_export_dir(config)
+    record = train_behaviour(config, run_dir, export_dir=export_dir, init_dir=args.init_from)
     print(
-        f"{args.robot}: medium policy at {record['timesteps']} steps, {record['config']['eval_actions']} return "
+        f"{name}: medium policy at {record['timesteps']} steps, {record['config']['eval_actions']} return "
         f"{sum(record['eval_returns']) / len(record['eval_returns']):.1f}, normalized score "
-        f"{record['eval_normalized_score']:.1f} (D4RL reference); written to "
-        f"{args.export_dir or 'the package policies/' + args.robot}"
+        f"{record['eval_normalized_score']:.1f} ({config.env_id}'s reference returns); written to {export_dir}"
     )
     return 0
 
@@ -149,12 +156,16 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m odrl_envs.collect", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
 
-    b = sub.add_parser("behaviour", help="train a medium SAC behaviour policy in a source world (resumable)")
-    b.add_argument("--robot", required=True, choices=["HalfCheetah", "Hopper", "Walker2d", "Ant"])
+    b = sub.add_parser("behaviour", help="train a medium SAC behaviour policy in a source or target world (resumable)")
+    b.add_argument("--robot", default=None, choices=["HalfCheetah", "Hopper", "Walker2d", "Ant"],
+                   help="train in this robot's source world")
+    b.add_argument("--task", default=None,
+                   help="train in this target world instead (with --select data: until its sampled actions score "
+                        "a third of the way from random to expert, ODRL's medium target quality)")
     b.add_argument("--seed", type=_SEED, default=0)
     b.add_argument("--max-timesteps", type=_COUNT, default=1_000_000)
-    b.add_argument("--run-dir", default=None, help="checkpoints and logs (default .behaviour_runs/ROBOT-seedN, ROBOT-data-seedN with --select data)")
-    b.add_argument("--export-dir", default=None, help="where the finished policy goes (default: inside the package)")
+    b.add_argument("--run-dir", default=None, help="checkpoints and logs (default .behaviour_runs/ROBOT-seedN or TASK-..., ROBOT-data-seedN with --select data)")
+    b.add_argument("--export-dir", default=None, help="where the finished policy goes (default: inside the package, policies/ROBOT or policies/targets/TASK)")
     b.add_argument("--threads", type=_THREADS, default=1, help="torch CPU threads")
     b.add_argument("--select", choices=["deterministic", "data"], default="deterministic",
                    help="deterministic: stop when the mean-action score is medium [35, 65]; data: when the "

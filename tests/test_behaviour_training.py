@@ -177,3 +177,61 @@ def test_a_warm_start_begins_from_the_given_weights_and_refuses_other_ones(tmp_p
                             deterministic=config.eval_actions == "deterministic")[0]
     assert record["eval_returns"][0] == pytest.approx(first, rel=1e-9)
     assert record["warm_start"] == shipped_info  # the chain of policies travels with the export
+
+
+def test_a_target_medium_config_trains_in_the_target_world_to_a_third_of_its_expert_return():
+    config = BehaviourConfig.matching_target_medium("halfcheetah-friction-0.1", seed=2)
+    # ODRL's spelling resolves; the robot comes from the task; the band is 100/3 +- the source tolerance
+    assert (config.world, config.robot, config.env_id, config.seed) == (
+        "HalfCheetah-friction-0.1", "HalfCheetah", "HalfCheetah-friction-0.1", 2)
+    assert config.eval_actions == "stochastic" and config.eval_episodes == 30
+    assert (config.band_low, config.stop_score, config.band_high) == pytest.approx((100 / 3 - 8, 100 / 3, 100 / 3 + 8))
+    assert BehaviourConfig(robot="Hopper").env_id == "Hopper-source"
+    with pytest.raises(ValueError, match="not a target task of Hopper"):
+        BehaviourConfig(robot="Hopper", world="Walker2d-gravity-0.5")
+    with pytest.raises(ValueError, match="not a target task of Hopper"):
+        BehaviourConfig(robot="Hopper", world="Hopper-source")
+    assert behaviour_command(config) == (
+        "python -m odrl_envs.collect behaviour --task HalfCheetah-friction-0.1 --seed 2 --select data")
+    assert behaviour_command(BehaviourConfig(**{**config.__dict__, "eval_every": 5})).endswith("# not a CLI config: see config")
+    # a record written before target worlds existed is a source policy
+    record = json.loads(json.dumps(BehaviourConfig(robot="Hopper").__dict__))
+    del record["world"]
+    assert config_from_json(record).env_id == "Hopper-source"
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["behaviour", "--robot", "Hopper", "--task", "Hopper-gravity-0.5", "--select", "data"], "not both"),
+    (["behaviour"], "name either --robot"),
+    (["behaviour", "--task", "Hopper-gravity-0.5"], "selected by its data's score; add --select data"),
+])
+def test_the_behaviour_cli_refuses_an_unclear_world(argv, message):
+    from odrl_envs import collect
+
+    with pytest.raises(ValueError, match=message):
+        collect._behaviour(collect.build_parser().parse_args(argv))
+
+
+def test_a_target_world_policy_is_scored_there_and_its_data_carry_its_quality(tmp_path):
+    # Trained (briefly) in Hopper-gravity-0.5: the recorded sampled-action returns replay in that
+    # world, not in the source world, and target data collected with it as it is (no fine-tuning)
+    # name it and its band's quality.
+    from odrl_envs.datasets.collection import collect_target
+
+    config = BehaviourConfig(**{**CONFIG, "max_timesteps": 200, "eval_every": 200, "eval_episodes": 2,
+                                "band_low": -100.0, "band_high": 100.0, "eval_actions": "stochastic",
+                                "world": "Hopper-gravity-0.5"})
+    torch.set_num_threads(1)
+    export = str(tmp_path / "export")
+    record = train_behaviour(config, str(tmp_path / "run"), export_dir=export)
+    assert record["env_id"] == "Hopper-gravity-0.5" and record["command"].startswith(
+        "python -m odrl_envs.collect behaviour --task Hopper-gravity-0.5")
+    model, info = load_behaviour_policy("Hopper", policy_dir=export)
+    there = rollout_returns(model, "Hopper-gravity-0.5", 2, seed=10_000, deterministic=False)
+    np.testing.assert_allclose(there, record["eval_returns"], rtol=1e-6)
+    assert not np.allclose(rollout_returns(model, "Hopper-source", 2, seed=10_000, deterministic=False), there)
+    data = collect_target("Hopper-gravity-0.5", 1_000, finetune_steps=0, policy_dir=export, progress=False)
+    meta = data.metadata
+    assert meta["quality"] == "medium" and meta["finetune_steps"] == 0
+    assert meta["behaviour_policy"]["env_id"] == "Hopper-gravity-0.5"
+    assert meta["behaviour_policy"]["eval_normalized_score"] == record["eval_normalized_score"]

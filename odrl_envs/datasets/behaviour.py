@@ -1,4 +1,6 @@
-"""Medium behaviour policies: SB3 SAC trained in a source world until it reaches D4RL-medium level.
+"""Medium behaviour policies: SB3 SAC trained in a source world until it reaches D4RL-medium level,
+or in a target world until it reaches ODRL's medium target quality (a third of the way from the
+target's random to its expert reference return).
 
 Training is resumable: every evaluation writes a checkpoint (network and optimizer weights,
 entropy coefficient, counters) and the replay buffer, each to a temporary name that is then
@@ -68,11 +70,22 @@ class BehaviourConfig:
     # init_dir) and how many SAC steps made them; None trains from scratch.
     init_sha256: str | None = None
     init_timesteps: int = 0
+    # The world SAC trains and is scored in: None is the robot's source world; a target task id
+    # trains a target-world policy (scored with that task's ODRL reference returns).
+    world: str | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "net_arch", tuple(self.net_arch))  # a list and its JSON record compare equal
         if self.robot not in ROBOTS:
             raise ValueError(f"robot {self.robot!r} is not one of {', '.join(ROBOTS)}")
+        if self.world is not None:
+            from odrl_envs.tasks import resolve_task_id
+
+            world = resolve_task_id(self.world)
+            if world.split("-")[0] != self.robot or world.endswith("-source"):
+                raise ValueError(f"world {self.world!r} is not a target task of {self.robot} (e.g. {self.robot}-gravity-0.5); "
+                                 "leave it out to train in the source world")
+            object.__setattr__(self, "world", world)
         if not self.band_low <= self.stop_score <= self.band_high:
             raise ValueError("stop_score must lie in [band_low, band_high]")
         if self.eval_actions not in EVAL_ACTIONS:
@@ -94,6 +107,25 @@ class BehaviourConfig:
                   "band_low": ref - D4RL_MEDIUM_TOLERANCE, "band_high": ref + D4RL_MEDIUM_TOLERANCE}
         return cls(robot=robot, **{**fields, **overrides})
 
+    @classmethod
+    def matching_target_medium(cls, task: str, **overrides) -> "BehaviourConfig":
+        """A config whose policy, trained in the target world `task`, collects ODRL-medium target
+        data: evaluations score DATA_EVAL_EPISODES episodes of sampled actions there, normalized
+        with the task's own reference returns, and stop at TARGET_MEDIUM_SCORE (+- the same
+        tolerance as the source policies')."""
+        from odrl_envs.tasks import resolve_task_id
+
+        task = resolve_task_id(task)
+        fields = {"eval_actions": "stochastic", "eval_episodes": DATA_EVAL_EPISODES, "eval_every": 10_000,
+                  "stop_score": TARGET_MEDIUM_SCORE, "band_low": TARGET_MEDIUM_SCORE - D4RL_MEDIUM_TOLERANCE,
+                  "band_high": TARGET_MEDIUM_SCORE + D4RL_MEDIUM_TOLERANCE, "world": task}
+        return cls(robot=task.split("-")[0], **{**fields, **overrides})
+
+    @property
+    def env_id(self) -> str:
+        """The gymnasium id of the world this policy trains and is scored in."""
+        return self.world or source_env_id(self.robot)
+
 
 EVAL_ACTIONS = ("deterministic", "stochastic")
 # D4RL-normalized scores of D4RL's medium-v2 datasets (the data, as commonly reported), and how far
@@ -103,6 +135,9 @@ D4RL_MEDIUM_TOLERANCE = 8.0
 # Episodes per sampled-action evaluation: Walker2d's returns spread so widely (falls) that a
 # 10-episode mean picked a policy scoring 61 whose data score 41 (200,000 transitions).
 DATA_EVAL_EPISODES = 30
+# ODRL's medium target data come from a policy at about a third of the target's expert return; on
+# the normalized scale (0 random, 100 expert) that is 33.3.
+TARGET_MEDIUM_SCORE = 100.0 / 3.0
 
 
 def config_from_json(stored: dict) -> BehaviourConfig:
@@ -282,11 +317,12 @@ def _warm_start(config: BehaviourConfig, model, env_id: str, init_dir: str | Non
 
 def train_behaviour(config: BehaviourConfig, run_dir: str, export_dir: str | None = None,
                     init_dir: str | None = None) -> dict:
-    """Train (or resume) SAC in `{robot}-source` until its evaluation score is medium
-    (`config.eval_actions`: of its mean actions, or of its sampled actions as in its data).
+    """Train (or resume) SAC in `config.env_id` (`{robot}-source`, or a target world) until its
+    evaluation score is medium (`config.eval_actions`: of its mean actions, or of its sampled
+    actions as in its data).
 
     Returns the export record. The exported policy goes to `export_dir`
-    (default: the package's `policies/{robot}`).
+    (default: `default_export_dir(config)`, inside the package).
     """
     torch.set_flush_denormal(True)  # weight decay leaves many weights denormal; on CPU they cost ~10x per matmul
     os.makedirs(run_dir, exist_ok=True)
@@ -303,7 +339,7 @@ def train_behaviour(config: BehaviourConfig, run_dir: str, export_dir: str | Non
     else:
         atomic_write_json(config_path, config_json)
 
-    env_id = source_env_id(config.robot)
+    env_id = config.env_id
     env = gymnasium.make(env_id)
     model = _build_sac(config, env)
     state = _load_checkpoint(run_dir, model)
@@ -371,7 +407,7 @@ def train_behaviour(config: BehaviourConfig, run_dir: str, export_dir: str | Non
         writer.close()
     if state["candidate"] is None:
         raise RuntimeError(
-            f"{config.robot}: no evaluation reached the medium band "
+            f"{config.env_id}: no evaluation reached the medium band "
             f"[{config.band_low}, {config.band_high}] within {config.max_timesteps} steps; see {run_dir}/{LOG_FILE}"
         )
     state["done"] = True
@@ -384,7 +420,7 @@ def export_policy(config: BehaviourConfig, run_dir: str, export_dir: str | None 
 
     ckpt = torch.load(os.path.join(run_dir, "checkpoint.pt"), map_location="cpu", weights_only=True)
     candidate = ckpt["state"]["candidate"]
-    export_dir = export_dir or os.path.join(POLICY_DIR, config.robot)
+    export_dir = export_dir or default_export_dir(config)
     os.makedirs(export_dir, exist_ok=True)
     tensors = load_file(os.path.join(run_dir, "candidate.safetensors"))
     weights_path = os.path.join(export_dir, WEIGHTS_FILE)
@@ -393,7 +429,7 @@ def export_policy(config: BehaviourConfig, run_dir: str, export_dir: str | None 
     _write_log(os.path.join(export_dir, LOG_FILE), log)
     record = {
         "robot": config.robot,
-        "env_id": source_env_id(config.robot),
+        "env_id": config.env_id,
         "algorithm": "SAC",
         "stable_baselines3_version": stable_baselines3.__version__,
         "config": dataclasses.asdict(config),
@@ -413,9 +449,18 @@ def export_policy(config: BehaviourConfig, run_dir: str, export_dir: str | None 
     return record
 
 
+def default_export_dir(config: BehaviourConfig) -> str:
+    """Where a finished policy goes by default: the package's `policies/{robot}` for a source
+    policy, `policies/targets/{task}` for a target-world one."""
+    if config.world is not None:
+        return os.path.join(POLICY_DIR, "targets", config.world)
+    return os.path.join(POLICY_DIR, config.robot)
+
+
 def behaviour_command(config: BehaviourConfig) -> str:
     """The `collect behaviour` command line that trains `config` (the CLI's two selections)."""
-    cmd = f"python -m odrl_envs.collect behaviour --robot {config.robot} --seed {config.seed}"
+    where = f"--task {config.world}" if config.world is not None else f"--robot {config.robot}"
+    cmd = f"python -m odrl_envs.collect behaviour {where} --seed {config.seed}"
     if config.max_timesteps != BehaviourConfig.max_timesteps:
         cmd += f" --max-timesteps {config.max_timesteps}"
     note = ""
@@ -426,6 +471,10 @@ def behaviour_command(config: BehaviourConfig) -> str:
     if config.eval_actions == "stochastic" and config.eval_episodes != DATA_EVAL_EPISODES:
         cmd += f" --eval-episodes {config.eval_episodes}"
         config = dataclasses.replace(config, eval_episodes=DATA_EVAL_EPISODES)
+    if config.world is not None:
+        if config == BehaviourConfig.matching_target_medium(config.world, seed=config.seed, max_timesteps=config.max_timesteps):
+            return cmd + " --select data" + note
+        return cmd + "  # not a CLI config: see config"
     if config == BehaviourConfig.matching_d4rl(config.robot, seed=config.seed, max_timesteps=config.max_timesteps):
         return cmd + " --select data" + note
     if config == BehaviourConfig(robot=config.robot, seed=config.seed, max_timesteps=config.max_timesteps):
