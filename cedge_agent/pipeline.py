@@ -57,7 +57,10 @@ class DataConfig:
 
     source_transitions: int = 1_000_000
     target_transitions: int = 5_000
-    target_finetune_steps: int = 15_000
+    # None: the store's medium data: the task's shipped target-world policy as it is where one ships
+    # (tasks where the fine-tuned source policy misses ODRL's medium band), else the source policy
+    # fine-tuned 15,000 SAC steps; an integer: the source policy fine-tuned that long, for every task
+    target_finetune_steps: int | None = None
     seed: int = 0  # the datasets are the benchmark's: one fixed seed, whatever the run's seed
     # the user's own files (D4RL, ODRL, Minari "minari://ID" or this package's hdf5) instead of the
     # store's; validated against the task, recorded with their content hash
@@ -68,7 +71,7 @@ class DataConfig:
     def __post_init__(self) -> None:
         n = integer(1, 100_000_000)
         check_fields(self, {"source_transitions": n, "target_transitions": n,
-                            "target_finetune_steps": integer(0, 100_000_000), "seed": SEED,
+                            "target_finetune_steps": optional(integer(0, 100_000_000)), "seed": SEED,
                             "target_quality": one_of("random", "medium", "expert")})
         for name in ("source_path", "target_path"):
             v = getattr(self, name)

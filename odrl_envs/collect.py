@@ -128,12 +128,17 @@ def _target(args) -> int:
                          "HalfCheetah-gravity-0.5 (source data: `collect source --robot ROBOT`)")
     from odrl_envs.datasets.collection import DEFAULT_FINETUNE_STEPS, EXPERT_FINETUNE_STEPS
 
+    from odrl_envs.datasets.store import default_target_policy
+
+    target_policy = default_target_policy(args.task, args.quality, args.finetune_steps, args.policy_dir)
+    if target_policy is not None:  # the store's medium data of this task: its target-world policy as it is
+        args.finetune_steps, args.policy_dir = 0, target_policy
     if args.finetune_steps is None:
         args.finetune_steps = {"random": 0, "expert": EXPERT_FINETUNE_STEPS}.get(args.quality, DEFAULT_FINETUNE_STEPS)
     if args.quality == "random":
         args.finetune_steps = 0
-    path = args.out or dataset_path(args.task, "target", args.transitions, args.seed, args.finetune_steps,
-                                    quality=args.quality)
+    path = args.out or dataset_path(args.task, "target", args.transitions, args.seed,
+                                    None if target_policy else args.finetune_steps, quality=args.quality)
     _check_out(path, args.overwrite)
     ds = collect_target(
         args.task,
@@ -207,8 +212,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="ODRL's target qualities: uniform actions, the medium policy, or a long fine-tuning")
     t.add_argument(
         "--finetune-steps", type=cli_int(0, 100_000_000), default=None,
-        help=f"SAC steps in the target world before collecting (default {DEFAULT_FINETUNE_STEPS} for medium, "
-             "300000 for expert; 0: source policy as is)",
+        help="SAC steps of the source policy in the target world before collecting (default for medium: the "
+             f"task's shipped target-world policy as it is where one ships, else {DEFAULT_FINETUNE_STEPS}; "
+             "300000 for expert; 0: the source policy as is)",
     )
     t.add_argument("--seed", type=_SEED, default=0)
     t.add_argument("--n-envs", type=cli_int(1, 1024), default=None, help="vectorized envs (default: one per 1000 transitions, <= 8)")

@@ -275,3 +275,33 @@ def test_store_refuses_a_file_collected_by_another_behaviour_policy(policy_dir, 
     save_file(tensors, os.path.join(mine, B.WEIGHTS_FILE))
     with pytest.raises(DatasetError, match="collected by behaviour policy .* but the policy in use is .* delete the file"):
         load("HalfCheetah", "source", n_transitions=1_000, policy_dir=mine)
+
+
+def test_a_task_with_a_shipped_target_world_policy_gets_its_medium_data_from_it(tmp_path, monkeypatch, capsys):
+    # Hopper-gravity-0.5 ships a target-world medium policy, HalfCheetah-gravity-0.5 does not (its
+    # fine-tuned source policy's data lie in ODRL's medium band there): the store's default medium
+    # data differ in policy and file, an explicit fine-tuning still means the source policy.
+    monkeypatch.setenv("ODRL_DATA_DIR", str(tmp_path))
+    task = "Hopper-gravity-0.5"
+    policy = B.shipped_target_policy(task)
+    assert policy == os.path.join(B.POLICY_DIR, "targets", task) and B.shipped_target_policy("HalfCheetah-gravity-0.5") is None
+    assert os.path.basename(dataset_path(task, "target", 300)) == f"{task}_n300_target-policy_seed0.hdf5"
+    assert os.path.basename(dataset_path(task, "target", 300, finetune_steps=0)) == f"{task}_n300_ft0_seed0.hdf5"
+    assert os.path.basename(dataset_path("HalfCheetah-gravity-0.5", "target", 300)) == "HalfCheetah-gravity-0.5_n300_ft15000_seed0.hdf5"
+    with pytest.raises(FileNotFoundError, match=f"collect target --task {task} --transitions 300 --seed 0`"):
+        load(task, "target", n_transitions=300, build=False)
+    ds = load(task, "target", n_transitions=300, progress=False)
+    meta = ds.metadata
+    assert meta["finetune_steps"] == 0 and meta["quality"] == "medium"
+    assert meta["behaviour_policy"]["env_id"] == task
+    assert meta["behaviour_sha256"] == B.file_sha256(os.path.join(policy, B.WEIGHTS_FILE))
+    # the CLI's default writes the same file's data
+    out = tmp_path / "cli.hdf5"
+    assert collect.main(["target", "--task", task, "--transitions", "300", "--out", str(out)]) == 0
+    np.testing.assert_array_equal(read_dataset(str(out))["actions"], ds["actions"])
+    # a file of the source policy as it is, put where the target-world policy's data belong, is refused
+    source_as_is = load(task, "target", n_transitions=300, finetune_steps=0, progress=False)
+    assert source_as_is.metadata["behaviour_policy"]["env_id"] == "Hopper-source"
+    os.replace(dataset_path(task, "target", 300, finetune_steps=0), dataset_path(task, "target", 300))
+    with pytest.raises(DatasetError, match="behaviour_policy.env_id='Hopper-source'; expected 'Hopper-gravity-0.5'"):
+        load(task, "target", n_transitions=300)

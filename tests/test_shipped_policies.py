@@ -154,3 +154,30 @@ def test_policy_table_row_remeasures_the_recorded_mean_action_score():
     assert row["deterministic_score"] == pytest.approx(float(normalized_score(info["env_id"], expected)), rel=1e-9)
     table = B.format_policy_table([row]).splitlines()
     assert len(table) == 3 and table[2].startswith(f"| HalfCheetah | {info['timesteps']:,} | deterministic |")
+
+
+TARGET_POLICIES = sorted(os.listdir(os.path.join(B.POLICY_DIR, "targets")))
+
+
+def test_target_world_policies_ship_for_the_tasks_whose_fine_tuned_data_miss_the_medium_band():
+    # HalfCheetah-friction-0.1's 15,000-step fine-tune scores 8.5 and Hopper-gravity-0.5's 16.8,
+    # below the band [25.3, 41.3]; the store's other tasks keep the fine-tune
+    assert TARGET_POLICIES == ["HalfCheetah-friction-0.1", "Hopper-gravity-0.5"]
+
+
+@pytest.mark.parametrize("task", TARGET_POLICIES)
+def test_shipped_target_world_policy_record_matches_weights_world_and_band(task):
+    path = B.shipped_target_policy(task)
+    assert path == os.path.join(B.POLICY_DIR, "targets", task)
+    with open(os.path.join(path, B.INFO_FILE), encoding="utf-8") as f:
+        info = json.load(f)
+    config = B.config_from_json(info["config"])
+    assert info["env_id"] == config.world == task and info["sha256"] == B.file_sha256(os.path.join(path, B.WEIGHTS_FILE))
+    # the CLI's target-medium config, warm-started from the robot's shipped source policy
+    source = os.path.join(B.POLICY_DIR, config.robot)
+    assert config == B.warm_start_config(B.BehaviourConfig.matching_target_medium(task), source)
+    assert info["warm_start"]["sha256"] == config.init_sha256
+    assert info["command"] == B.behaviour_command(config)
+    assert config.band_low <= info["eval_normalized_score"] <= config.band_high
+    assert info["eval_normalized_score"] == pytest.approx(float(normalized_score(task, float(np.mean(info["eval_returns"])))))
+    assert len(info["eval_returns"]) == config.eval_episodes == 30

@@ -457,6 +457,14 @@ def default_export_dir(config: BehaviourConfig) -> str:
     return os.path.join(POLICY_DIR, config.robot)
 
 
+def shipped_target_policy(task: str) -> str | None:
+    """The directory of `task`'s shipped target-world medium policy (`policies/targets/{task}`),
+    or None where none ships. One ships for a task whose fine-tuned source policy misses ODRL's
+    medium band there; the data store collects that task's medium target data with it."""
+    path = os.path.join(POLICY_DIR, "targets", task)
+    return path if os.path.exists(os.path.join(path, WEIGHTS_FILE)) else None
+
+
 def behaviour_command(config: BehaviourConfig) -> str:
     """The `collect behaviour` command line that trains `config` (the CLI's two selections)."""
     where = f"--task {config.world}" if config.world is not None else f"--robot {config.robot}"

@@ -4,7 +4,14 @@ Files live in the data directory: ``$ODRL_DATA_DIR`` if set, else the user cache
 (``platformdirs.user_cache_dir("odrl_envs")``, e.g. ``~/.cache/odrl_envs``)::
 
     {data_dir}/source/{Robot}-source_n{N}_seed{S}.hdf5
-    {data_dir}/target/{Task}_n{N}_ft{F}_seed{S}.hdf5
+    {data_dir}/target/{Task}_n{N}_ft{F}_seed{S}.hdf5             (the source policy fine-tuned F steps)
+    {data_dir}/target/{Task}_n{N}_target-policy_seed{S}.hdf5     (the task's shipped target-world policy)
+
+A task's default medium target data come from its shipped target-world medium policy where one
+ships (:func:`~odrl_envs.datasets.behaviour.shipped_target_policy`: tasks where the fine-tuned
+source policy misses ODRL's medium band), else from the source policy fine-tuned
+``DEFAULT_FINETUNE_STEPS`` there; an explicit ``finetune_steps`` or ``policy_dir`` always means
+the (given or shipped) source policy fine-tuned that long.
 
 The name encodes every setting that changes the data, so different settings never share a file.
 A file that exists but is truncated, corrupt, invalid or made with other settings is reported
@@ -76,18 +83,41 @@ def dataset_path(
         n = DEFAULT_SOURCE_TRANSITIONS if n_transitions is None else int(n_transitions)
         return os.path.join(root, "source", f"{name}_n{n}_seed{int(seed)}.hdf5")
     n = DEFAULT_TARGET_TRANSITIONS if n_transitions is None else int(n_transitions)
+    if default_target_policy(name, quality, finetune_steps) is not None:
+        return os.path.join(root, "target", f"{name}_n{n}_target-policy_seed{int(seed)}.hdf5")
     ft = DEFAULT_FINETUNE_STEPS if finetune_steps is None else int(finetune_steps)
     q = "" if quality == "medium" else f"_{quality}"
     return os.path.join(root, "target", f"{name}{q}_n{n}_ft{ft}_seed{int(seed)}.hdf5")
 
 
-def _expected(kind: str, task: str, n: int, seed: int, ft: int | None, quality: str = "medium") -> dict[str, Any]:
+def default_target_policy(task: str, quality: str = "medium", finetune_steps: int | None = None,
+                          policy_dir: str | None = None) -> str | None:
+    """The shipped target-world policy that collects ``task``'s medium target data when the
+    request leaves the policy and the fine-tuning to the store, else None."""
+    if quality != "medium" or finetune_steps is not None or policy_dir is not None:
+        return None
+    from odrl_envs.datasets.behaviour import shipped_target_policy
+
+    return shipped_target_policy(task)
+
+
+def _expected(kind: str, task: str, n: int, seed: int, ft: int | None, quality: str = "medium",
+              target_policy: str | None = None) -> dict[str, Any]:
     expected = {"task": task, "kind": kind, "n_transitions": n, "seed": seed}
     if kind == "target":
         expected["finetune_steps"] = ft
         if quality != "medium":
             expected["quality"] = quality
+    if target_policy is not None:  # the file must hold that policy's data, not the source policy's as is
+        expected["behaviour_policy.env_id"] = task
     return expected
+
+
+def _metadata_value(metadata: dict[str, Any], key: str) -> Any:
+    value: Any = metadata
+    for part in key.split("."):
+        value = value.get(part) if isinstance(value, dict) else None
+    return value
 
 
 def load(
@@ -115,8 +145,9 @@ def load(
       ``FileNotFoundError`` with the command that builds it.
 
     ``kind="source"``: ``{Robot}-source`` data of ``task``'s robot (default 1,000,000
-    transitions). ``kind="target"``: ``task``'s target data (default 5,000 transitions,
-    ``finetune_steps`` default :data:`~odrl_envs.datasets.collection.DEFAULT_FINETUNE_STEPS`).
+    transitions). ``kind="target"``: ``task``'s target data (default 5,000 transitions; medium:
+    the task's shipped target-world policy as it is where one ships, else ``finetune_steps``
+    default :data:`~odrl_envs.datasets.collection.DEFAULT_FINETUNE_STEPS`).
     Env counts are the collectors' defaults, so a stored file is a function of its name's settings.
     Raises :class:`DatasetError` for a stored file that is corrupt or was made with other
     settings; such a file is left in place for the user to inspect or delete.
@@ -141,22 +172,25 @@ def load(
     quality = quality if kind == "target" else "medium"
     default_ft = {"random": 0, "expert": EXPERT_FINETUNE_STEPS}.get(quality, DEFAULT_FINETUNE_STEPS)
     ft = int(default_ft if finetune_steps is None or quality == "random" else finetune_steps) if kind == "target" else None
-    file = dataset_path(name, kind, n, seed, ft, root=root, quality=quality)
+    target_policy = default_target_policy(name, quality, finetune_steps, policy_dir) if kind == "target" else None
+    if target_policy is not None:  # collected by it as it is
+        ft, policy_dir = 0, target_policy
+    file = dataset_path(name, kind, n, seed, None if target_policy else ft, root=root, quality=quality)
     if os.path.exists(file):
         try:
             ds = read_dataset(file, task=name)
         except DatasetError as exc:
             raise DatasetError(f"{exc}\nThe data store did not use or overwrite it; delete {file} to rebuild it.") from None
-        for key, want in _expected(kind, name, n, seed, ft, quality).items():
-            if ds.metadata.get(key) != want:
+        for key, want in _expected(kind, name, n, seed, ft, quality, target_policy).items():
+            if _metadata_value(ds.metadata, key) != want:
                 raise DatasetError(
-                    f"{file}: metadata {key}={ds.metadata.get(key)!r}; expected {want!r} for this request. The file was "
+                    f"{file}: metadata {key}={_metadata_value(ds.metadata, key)!r}; expected {want!r} for this request. The file was "
                     f"not made with these settings; delete it to rebuild"
                 )
         _check_behaviour_policy(ds, file, name, policy_dir)
         return ds
 
-    command = _command(name, kind, n, seed, ft) + ("" if quality == "medium" else f" --quality {quality}")
+    command = _command(name, kind, n, seed, None if target_policy else ft) + ("" if quality == "medium" else f" --quality {quality}")
     if not build:
         raise FileNotFoundError(f"no {kind} dataset for {name} at {file}; build it with `{command}` or pass build=True")
     from odrl_envs.atomic import check_writable_dir
@@ -170,8 +204,8 @@ def load(
         fcntl.flock(lock, fcntl.LOCK_EX)
         try:
             if os.path.exists(file):
-                return load(task, kind, n_transitions=n, seed=seed, finetune_steps=ft, build=False, root=root,
-                            quality=quality)
+                return load(task, kind, n_transitions=n, seed=seed, finetune_steps=None if target_policy else ft,
+                            build=False, root=root, quality=quality)
             return _build(name, kind, n, seed, ft, file, policy_dir, progress, quality)
         finally:
             fcntl.flock(lock, fcntl.LOCK_UN)
@@ -214,6 +248,8 @@ def _build(name: str, kind: str, n: int, seed: int, ft: int | None, file: str, p
 
 
 def _command(task: str, kind: str, n: int, seed: int, ft: int | None) -> str:
+    """The CLI line that builds the file; ``ft`` None: the store's default (the task's target-world policy)."""
     if kind == "source":
         return f"python -m odrl_envs.collect source --robot {task.split('-')[0]} --transitions {n} --seed {seed}"
-    return f"python -m odrl_envs.collect target --task {task} --transitions {n} --finetune-steps {ft} --seed {seed}"
+    finetune = "" if ft is None else f" --finetune-steps {ft}"
+    return f"python -m odrl_envs.collect target --task {task} --transitions {n}{finetune} --seed {seed}"
