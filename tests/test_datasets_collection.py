@@ -299,9 +299,16 @@ def test_a_task_with_a_shipped_target_world_policy_gets_its_medium_data_from_it(
     out = tmp_path / "cli.hdf5"
     assert collect.main(["target", "--task", task, "--transitions", "300", "--out", str(out)]) == 0
     np.testing.assert_array_equal(read_dataset(str(out))["actions"], ds["actions"])
+    band = meta["quality_detail"]["odrl_medium_band"]
+    assert band == pytest.approx([100 / 3 - 8, 100 / 3 + 8])
+    capsys.readouterr()
     # a file of the source policy as it is, put where the target-world policy's data belong, is refused
     source_as_is = load(task, "target", n_transitions=300, finetune_steps=0, progress=False)
     assert source_as_is.metadata["behaviour_policy"]["env_id"] == "Hopper-source"
+    detail = source_as_is.metadata["quality_detail"]
+    assert detail["in_odrl_medium_band"] == (band[0] <= detail["normalized_score"] <= band[1])
+    # the fine-tuned (here: unchanged) source policy's data are told when they miss the band, with the way out
+    assert ("outside ODRL's medium band" in capsys.readouterr().err) == (not detail["in_odrl_medium_band"])
     os.replace(dataset_path(task, "target", 300, finetune_steps=0), dataset_path(task, "target", 300))
     with pytest.raises(DatasetError, match="behaviour_policy.env_id='Hopper-source'; expected 'Hopper-gravity-0.5'"):
         load(task, "target", n_transitions=300)

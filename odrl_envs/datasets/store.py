@@ -239,10 +239,21 @@ def _build(name: str, kind: str, n: int, seed: int, ft: int | None, file: str, p
 
         ds = collect_source(name, n, seed=seed, n_envs=DEFAULT_SOURCE_ENVS, policy_dir=policy_dir, progress=progress)
     else:
-        from odrl_envs.datasets.collection import collect_target
+        from odrl_envs.datasets.collection import collect_target, robot_of
 
         ds = collect_target(name, n, finetune_steps=ft, seed=seed, policy_dir=policy_dir, progress=progress,
                             quality=quality)
+        detail = ds.metadata["quality_detail"]
+        # a target-world policy was held to the band on 30 episodes; a fine-tuned one only has these data
+        fine_tuned = ds.metadata["behaviour_policy"]["env_id"] != name
+        if quality == "medium" and fine_tuned and not detail["in_odrl_medium_band"]:
+            from odrl_envs.datasets.behaviour import POLICY_DIR
+
+            low, high = detail["odrl_medium_band"]
+            print(f"odrl_envs: note: these medium data of {name} score {detail['normalized_score']:.1f}, outside ODRL's "
+                  f"medium band [{low:.1f}, {high:.1f}]; a policy trained there matches it: `python -m odrl_envs.collect "
+                  f"behaviour --task {name} --select data --init-from {os.path.join(POLICY_DIR, robot_of(name))}`",
+                  file=sys.stderr)
     ds.metadata = write_dataset(file, ds, ds.metadata)
     return ds
 
