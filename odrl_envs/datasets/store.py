@@ -243,10 +243,10 @@ def _build(name: str, kind: str, n: int, seed: int, ft: int | None, file: str, p
 
         ds = collect_target(name, n, finetune_steps=ft, seed=seed, policy_dir=policy_dir, progress=progress,
                             quality=quality)
-        detail = ds.metadata["quality_detail"]
+        detail = ds.metadata.get("quality_detail", {})
         # a target-world policy was held to the band on 30 episodes; a fine-tuned one only has these data
-        fine_tuned = ds.metadata["behaviour_policy"]["env_id"] != name
-        if quality == "medium" and fine_tuned and not detail["in_odrl_medium_band"]:
+        fine_tuned = quality == "medium" and ds.metadata["behaviour_policy"]["env_id"] != name
+        if fine_tuned and not detail["in_odrl_medium_band"]:
             from odrl_envs.datasets.behaviour import POLICY_DIR
 
             low, high = detail["odrl_medium_band"]
