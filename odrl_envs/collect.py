@@ -21,6 +21,7 @@ from odrl_envs.argtypes import cli_int
 _COUNT = cli_int(1, 100_000_000)
 _SEED = cli_int(0, 2**31 - 1)
 _THREADS = cli_int(1, 512)
+_EVAL_EVERY = cli_int(100, 10_000_000)  # behaviour.MIN_EVAL_EVERY; not imported here, since that module loads torch
 
 
 def _behaviour(args) -> int:
@@ -31,9 +32,11 @@ def _behaviour(args) -> int:
     torch.set_num_threads(args.threads)
     if (args.robot is None) == (args.task is None):
         raise ValueError("name either --robot R (a policy of the source world) or --task T (one of a target world), not both")
-    if args.eval_episodes is not None and args.select != "data":
-        raise ValueError("--eval-episodes sets the evaluations of --select data; add --select data or drop it")
+    if (args.eval_episodes is not None or args.eval_every is not None) and args.select != "data":
+        raise ValueError("--eval-episodes and --eval-every set the evaluations of --select data; add --select data or drop them")
     episodes = {} if args.eval_episodes is None else {"eval_episodes": args.eval_episodes}
+    if args.eval_every is not None:
+        episodes["eval_every"] = args.eval_every
     if args.task is not None:
         if args.select != "data":
             raise ValueError(f"--task {args.task}: a target-world policy is selected by its data's score; add --select data")
@@ -177,6 +180,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "sampled-action score (what the data hold) reaches D4RL's medium-v2 dataset score +- 8")
     b.add_argument("--eval-episodes", type=cli_int(1, 1000), default=None,
                    help="episodes per evaluation with --select data (default 30)")
+    b.add_argument("--eval-every", type=_EVAL_EVERY, default=None,
+                   help="SAC steps between evaluations with --select data (default 10,000; fewer for a warm start "
+                        "that crosses the band within a few thousand steps)")
     b.add_argument("--init-from", default=None, metavar="POLICY_DIR",
                    help="start from this policy directory's weights (e.g. the shipped one, copied first: the export "
                         "replaces it) instead of from scratch; its replay buffer starts with its own actions")

@@ -138,10 +138,18 @@ def test_the_recorded_command_names_the_cli_selection_that_trains_the_config():
         base + " --max-timesteps 500000 --select data")
     assert behaviour_command(BehaviourConfig.matching_d4rl("Walker2d", seed=1, eval_episodes=10)) == (
         base + " --eval-episodes 10 --select data")
+    assert behaviour_command(BehaviourConfig.matching_target_medium("HalfCheetah-gravity-2.0", seed=1, eval_every=2_000)) == (
+        "python -m odrl_envs.collect behaviour --task HalfCheetah-gravity-2.0 --seed 1 --eval-every 2000 --select data")
     from odrl_envs import collect
 
-    with pytest.raises(ValueError, match="--eval-episodes sets the evaluations of --select data"):
-        collect._behaviour(collect.build_parser().parse_args(["behaviour", "--robot", "Hopper", "--eval-episodes", "3"]))
+    parsed = collect.build_parser().parse_args(["behaviour", "--task", "HalfCheetah-gravity-2.0", "--select", "data",
+                                                "--eval-every", "2000"])
+    assert parsed.eval_every == 2000
+    for flag in ("--eval-episodes", "--eval-every"):
+        with pytest.raises(ValueError, match="--eval-episodes and --eval-every set the evaluations of --select data"):
+            collect._behaviour(collect.build_parser().parse_args(["behaviour", "--robot", "Hopper", flag, "300"]))
+    with pytest.raises(SystemExit):  # below the CLI's floor of 100 steps
+        collect.build_parser().parse_args(["behaviour", "--robot", "Hopper", "--select", "data", "--eval-every", "5"])
 
 
 def test_a_warm_start_begins_from_the_given_weights_and_refuses_other_ones(tmp_path):
@@ -193,6 +201,8 @@ def test_a_target_medium_config_trains_in_the_target_world_to_a_third_of_its_exp
         BehaviourConfig(robot="Hopper", world="Hopper-source")
     assert behaviour_command(config) == (
         "python -m odrl_envs.collect behaviour --task HalfCheetah-friction-0.1 --seed 2 --select data")
+    assert behaviour_command(BehaviourConfig(**{**config.__dict__, "batch_size": 64})).endswith("# not a CLI config: see config")
+    # evaluations closer than the CLI allows are not a CLI config either
     assert behaviour_command(BehaviourConfig(**{**config.__dict__, "eval_every": 5})).endswith("# not a CLI config: see config")
     # a record written before target worlds existed is a source policy
     record = json.loads(json.dumps(BehaviourConfig(robot="Hopper").__dict__))

@@ -103,7 +103,7 @@ class BehaviourConfig:
         if robot not in D4RL_MEDIUM_SCORES:
             raise ValueError(f"robot {robot!r} is not one of {', '.join(D4RL_MEDIUM_SCORES)}")
         ref = D4RL_MEDIUM_SCORES[robot]
-        fields = {"eval_actions": "stochastic", "eval_episodes": DATA_EVAL_EPISODES, "eval_every": 10_000, "stop_score": ref,
+        fields = {"eval_actions": "stochastic", "eval_episodes": DATA_EVAL_EPISODES, "eval_every": DATA_EVAL_EVERY, "stop_score": ref,
                   "band_low": ref - D4RL_MEDIUM_TOLERANCE, "band_high": ref + D4RL_MEDIUM_TOLERANCE}
         return cls(robot=robot, **{**fields, **overrides})
 
@@ -116,7 +116,7 @@ class BehaviourConfig:
         from odrl_envs.tasks import resolve_task_id
 
         task = resolve_task_id(task)
-        fields = {"eval_actions": "stochastic", "eval_episodes": DATA_EVAL_EPISODES, "eval_every": 10_000,
+        fields = {"eval_actions": "stochastic", "eval_episodes": DATA_EVAL_EPISODES, "eval_every": DATA_EVAL_EVERY,
                   "stop_score": TARGET_MEDIUM_SCORE, "band_low": TARGET_MEDIUM_SCORE - D4RL_MEDIUM_TOLERANCE,
                   "band_high": TARGET_MEDIUM_SCORE + D4RL_MEDIUM_TOLERANCE, "world": task}
         return cls(robot=task.split("-")[0], **{**fields, **overrides})
@@ -135,6 +135,9 @@ D4RL_MEDIUM_TOLERANCE = 8.0
 # Episodes per sampled-action evaluation: Walker2d's returns spread so widely (falls) that a
 # 10-episode mean picked a policy scoring 61 whose data score 41 (200,000 transitions).
 DATA_EVAL_EPISODES = 30
+# SAC steps between those evaluations (the CLI's --eval-every changes it, down to MIN_EVAL_EVERY).
+DATA_EVAL_EVERY = 10_000
+MIN_EVAL_EVERY = 100
 # ODRL's medium target data come from a policy at about a third of the target's expert return; on
 # the normalized scale (0 random, 100 expert) that is 33.3.
 TARGET_MEDIUM_SCORE = 100.0 / 3.0
@@ -479,6 +482,9 @@ def behaviour_command(config: BehaviourConfig) -> str:
     if config.eval_actions == "stochastic" and config.eval_episodes != DATA_EVAL_EPISODES:
         cmd += f" --eval-episodes {config.eval_episodes}"
         config = dataclasses.replace(config, eval_episodes=DATA_EVAL_EPISODES)
+    if config.eval_actions == "stochastic" and config.eval_every != DATA_EVAL_EVERY and config.eval_every >= MIN_EVAL_EVERY:
+        cmd += f" --eval-every {config.eval_every}"
+        config = dataclasses.replace(config, eval_every=DATA_EVAL_EVERY)
     if config.world is not None:
         if config == BehaviourConfig.matching_target_medium(config.world, seed=config.seed, max_timesteps=config.max_timesteps):
             return cmd + " --select data" + note
