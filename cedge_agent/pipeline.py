@@ -415,10 +415,14 @@ def run_label(spec: RunSpec, config: PipelineConfig) -> str:
     """The spec's label, marked "+dyn" where the run uses the target dynamics model,
     "+target-starts" / "+data-starts" where its synthetic segments start at real states and "+source"
     where its IQL also trains on the source data, so reports never pool runs made with and without
-    these additions to the paper's method."""
+    these additions to the paper's method; "+synN" where IQL's batches hold N synthetic rows rather than
+    iql.batch_size."""
     policy = spec.method == "cedge-policy"
     starts = START_STATE_MARKS[config.synthetic.start_states] if policy else ""
     downstream = DOWNSTREAM_MARKS[config.synthetic.downstream] if policy else ""
+    share = config.synthetic.synthetic_batch
+    if policy and share not in (0, config.iql.batch_size):
+        downstream += f"+syn{share}"
     return spec.label + ("+dyn" if uses_dynamics_model(spec, config) else "") + starts + downstream
 
 
@@ -708,6 +712,8 @@ class Pipeline:
             synthetic = datasets.read_dataset(self.run.outputs("synthetic")["path"], task=self.spec.task)
             names = self.config.synthetic.downstream.split("+")  # DOWNSTREAM's values name the datasets
             train_sets = [{"synthetic": synthetic, "source": source, "target": target}[n] for n in names]
+            rows = self.config.synthetic.synthetic_batch or self.config.iql.batch_size
+            batch_sizes = [rows if n == "synthetic" else self.config.iql.batch_size for n in names]
         elif self.spec.method == "dara":
             from cedge_agent.baselines.dara import augment_rewards, load_classifiers
 
@@ -715,14 +721,16 @@ class Pipeline:
             train_sets, names = [augment_rewards(source, clf, dara_config), target], ["source (DARA)", "target"]
         else:
             train_sets, names = self._chosen_data()
+        if self.spec.method != "cedge-policy":
+            batch_sizes = [self.config.iql.batch_size] * len(train_sets)
         low, high = self._action_bounds()
         eval_env = self.spec.task if self.config.iql.eval_every > 0 else None  # periodic evaluation, if asked for
         iql_config = self.config.iql
         if self.config.iql_reward_normalization:
             # From whole episodes of real data, never from synthetic segments.
             iql_config = dataclasses.replace(iql_config, reward_scale=episode_return_scale(_merge(source, target)))
-        train_iql(train_sets, self.path("iql"), iql_config, action_low=low, action_high=high, eval_env=eval_env,
-                  task=self.spec.task, device=self.device, progress=self.progress, dataset_names=names)
+        train_iql(train_sets, self.path("iql"), iql_config, batch_sizes=batch_sizes, action_low=low, action_high=high,
+                  eval_env=eval_env, task=self.spec.task, device=self.device, progress=self.progress, dataset_names=names)
         return {"agent": self.path("iql", "policy.zip"), "kind": "sb3"}, False
 
     def _chosen_data(self) -> tuple[list, list[str]]:

@@ -238,6 +238,9 @@ class SyntheticConfig:
     # segment): generation then branches from the states the target world and its data visit
     start_states: str = "noise"
     downstream: str = "synthetic+target"  # IQL's datasets (DOWNSTREAM); the paper's D_syn u D_trg
+    # rows of the synthetic data in each IQL batch; 0 gives it iql.batch_size like every other dataset
+    # (the paper's 256 per replay buffer). Fewer weight the real target data more.
+    synthetic_batch: int = 0
     quality_transitions: int = 2000  # transitions per group checked against the true simulator
     unguided_segments: int = 2048  # segments sampled without guidance, for the quality report only
     seed: int = 0
@@ -250,7 +253,7 @@ class SyntheticConfig:
             "quality_transitions": self.quality_transitions >= 0, "unguided_segments": self.unguided_segments >= 0,
             "first_stage": self.first_stage in ("domain", "dynamics"),
             "start_states": self.start_states in START_STATES,
-            "downstream": self.downstream in DOWNSTREAM,
+            "downstream": self.downstream in DOWNSTREAM, "synthetic_batch": self.synthetic_batch >= 0,
         }.items() if not ok]
         if bad:
             raise ValueError(f"SyntheticConfig: invalid {', '.join(f'{k}={getattr(self, k)!r}' for k in bad)}")

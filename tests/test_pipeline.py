@@ -112,7 +112,26 @@ def test_downstream_with_source_trains_iql_on_synthetic_source_and_target(worksp
     assert meta["dataset_names"] == ["synthetic", "source", "target"]
     assert meta["dataset_sizes"] == [len(d["observations"]) for d in (syn, source, target)]
     assert meta["data_sha256"] == dataset_fingerprint([syn, source, target])
+    assert meta["batch_sizes"] == [resolve_config(spec).iql.batch_size] * 3
     assert record["label"].endswith("+source")
+
+
+def test_a_smaller_synthetic_batch_reaches_iql_and_marks_the_label(workspace):
+    from cedge_agent.pipeline import RunSpec, resolve_config, run_label
+
+    spec = RunSpec(task=TASK, method="cedge-policy", preset="smoke")
+    rows = resolve_config(spec).iql.batch_size // 4
+    run_dir, record = _train(workspace, "cedge-policy", "--no-eval", "--set", f"synthetic.synthetic_batch={rows}",
+                             run_name="policy-synthetic-batch")
+    with open(run_dir / "iql" / "config.json") as f:
+        meta = json.load(f)
+    assert meta["dataset_names"] == ["synthetic", "target"]
+    assert meta["batch_sizes"] == [rows, resolve_config(spec).iql.batch_size]
+    assert record["label"].endswith(f"+syn{rows}")
+    # the default and an explicit iql.batch_size are the paper's equal batches: no mark
+    assert run_label(spec, resolve_config(spec, [f"synthetic.synthetic_batch={rows * 4}"])) == run_label(spec, resolve_config(spec))
+    with pytest.raises(ValueError, match="synthetic_batch"):
+        resolve_config(spec, ["synthetic.synthetic_batch=-1"])
 
 
 def test_quickstart_runs_the_policy_beside_the_planner_on_shared_energies(workspace, capsys):
