@@ -278,16 +278,16 @@ def test_store_refuses_a_file_collected_by_another_behaviour_policy(policy_dir, 
 
 
 def test_a_task_with_a_shipped_target_world_policy_gets_its_medium_data_from_it(tmp_path, monkeypatch, capsys):
-    # Hopper-gravity-0.5 ships a target-world medium policy, HalfCheetah-gravity-0.5 does not (its
-    # fine-tuned source policy's data lie in ODRL's medium band there): the store's default medium
-    # data differ in policy and file, an explicit fine-tuning still means the source policy.
+    # Hopper-gravity-0.5 ships a target-world medium policy, Walker2d-gravity-0.5 does not (it keeps
+    # the fine-tuned source policy): the store's default medium data differ in policy and file, an
+    # explicit fine-tuning still means the source policy.
     monkeypatch.setenv("ODRL_DATA_DIR", str(tmp_path))
     task = "Hopper-gravity-0.5"
     policy = B.shipped_target_policy(task)
-    assert policy == os.path.join(B.POLICY_DIR, "targets", task) and B.shipped_target_policy("HalfCheetah-gravity-0.5") is None
+    assert policy == os.path.join(B.POLICY_DIR, "targets", task) and B.shipped_target_policy("Walker2d-gravity-0.5") is None
     assert os.path.basename(dataset_path(task, "target", 300)) == f"{task}_n300_target-policy_seed0.hdf5"
     assert os.path.basename(dataset_path(task, "target", 300, finetune_steps=0)) == f"{task}_n300_ft0_seed0.hdf5"
-    assert os.path.basename(dataset_path("HalfCheetah-gravity-0.5", "target", 300)) == "HalfCheetah-gravity-0.5_n300_ft15000_seed0.hdf5"
+    assert os.path.basename(dataset_path("Walker2d-gravity-0.5", "target", 300)) == "Walker2d-gravity-0.5_n300_ft15000_seed0.hdf5"
     with pytest.raises(FileNotFoundError, match=f"collect target --task {task} --transitions 300 --seed 0`"):
         load(task, "target", n_transitions=300, build=False)
     ds = load(task, "target", n_transitions=300, progress=False)

@@ -161,9 +161,11 @@ TARGET_POLICIES = sorted(os.listdir(os.path.join(B.POLICY_DIR, "targets")))
 
 def test_target_world_policies_ship_for_the_tasks_whose_fine_tuned_data_miss_the_medium_band():
     # HalfCheetah-friction-0.1's 15,000-step fine-tune scores 8.5 and Hopper-gravity-0.5's 16.8,
-    # below the band [25.3, 41.3], HalfCheetah-gravity-2.0's 45.4 above it (2,000 steps: 37.8);
-    # the store's other tasks keep the fine-tune
-    assert TARGET_POLICIES == ["HalfCheetah-friction-0.1", "HalfCheetah-gravity-2.0", "Hopper-gravity-0.5"]
+    # below the band [25.3, 41.3], HalfCheetah-gravity-2.0's 45.4 and HalfCheetah-gravity-0.5's 49.6
+    # above it (2,000 steps from the source policy: 37.8; 120,000 from scratch: 39.6); the store's
+    # other tasks keep the fine-tune
+    assert TARGET_POLICIES == ["HalfCheetah-friction-0.1", "HalfCheetah-gravity-0.5", "HalfCheetah-gravity-2.0",
+                               "Hopper-gravity-0.5"]
 
 
 @pytest.mark.parametrize("task", TARGET_POLICIES)
@@ -175,11 +177,13 @@ def test_shipped_target_world_policy_record_matches_weights_world_and_band(task)
     config = B.config_from_json(info["config"])
     assert info["env_id"] == config.world == task and info["sha256"] == B.file_sha256(os.path.join(path, B.WEIGHTS_FILE))
     # the CLI's target-medium config (at its own evaluation interval and step cap, both CLI flags),
-    # warm-started from the robot's shipped source policy
-    source = os.path.join(B.POLICY_DIR, config.robot)
+    # trained from scratch or warm-started from the robot's shipped source policy
     cli = B.BehaviourConfig.matching_target_medium(task, eval_every=config.eval_every, max_timesteps=config.max_timesteps)
-    assert config == B.warm_start_config(cli, source)
-    assert info["warm_start"]["sha256"] == config.init_sha256
+    if config.init_sha256 is None:
+        assert config == cli and info.get("warm_start") is None
+    else:
+        assert config == B.warm_start_config(cli, os.path.join(B.POLICY_DIR, config.robot))
+        assert info["warm_start"]["sha256"] == config.init_sha256
     assert info["command"] == B.behaviour_command(config)
     assert config.band_low <= info["eval_normalized_score"] <= config.band_high
     assert info["eval_normalized_score"] == pytest.approx(float(normalized_score(task, float(np.mean(info["eval_returns"])))))
