@@ -1,0 +1,37 @@
+"""Stop 38's CEDGE-Policy cells on HalfCheetah-gravity-0.5 (dev) and HalfCheetah-gravity-2.0 (held
+out), on their target-world medium data, beside IQL on the same data, from the committed run
+records (40 episodes each: the run's own 10 and 10 more for each of env seeds 1, 2, 3), with the
+synthetic data's target-dynamics errors; then stop 37's HalfCheetah-friction-0.1 shares.
+
+    python3 docs/results/synthetic_batch_stop38.py
+
+`synthetic.synthetic_batch=N` gives N synthetic rows per IQL step beside 256 target rows (256 each
+is the paper's and the default).
+"""
+
+import json
+import os
+
+from heldout_stop34 import HERE, print_scores
+from synthetic_batch_stop37 import IQL, SHARES, report
+
+QUALITY = ("source_replayed_dynamics_rmse", "unguided_dynamics_rmse", "guided_dynamics_rmse",
+           "guided_filtered_dynamics_rmse")
+
+
+def report_stop38(task: str) -> None:
+    root = os.path.join(HERE, "runs_avx2zen3_stop38", task)
+    print(task)
+    present = {k: v for k, v in {**SHARES, **IQL}.items() if os.path.isdir(os.path.join(root, v))}
+    print_scores(root, present, low=20)
+    for label, run in present.items():
+        quality = json.load(open(os.path.join(root, run, "run.json"))).get("synthetic_quality")
+        if quality:
+            print(f"  {label}: target-dynamics RMSE source replayed / unguided / guided / guided + filtered "
+                  + " / ".join(f"{quality[k]:.3f}" for k in QUALITY))
+
+
+if __name__ == "__main__":
+    for task in ("HalfCheetah-gravity-0.5", "HalfCheetah-gravity-2.0"):
+        report_stop38(task)
+    report("HalfCheetah-friction-0.1", os.path.join(HERE, "runs_avx2zen3_stop36", "HalfCheetah-friction-0.1"))
