@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Evaluate a trained agent in a target world, or report on many runs.
 
-    python evaluate.py --run runs/HalfCheetah-gravity-0.5/cedge-policy_dyn_data-starts-cpu-seed0
+    python evaluate.py --run runs/HalfCheetah-gravity-0.5/cedge-policy_dyn_data-starts_syn16-cpu-seed0
     python evaluate.py --model policy.zip --task HalfCheetah-gravity-0.5 --episodes 10 --seeds 0 1 2
     python evaluate.py --model RUN/planner --task Walker2d-gravity-0.5 --episodes 5 --seeds 0 --processes 2
     python evaluate.py report runs/            # markdown table + plot of every evaluated run

@@ -136,6 +136,11 @@ class PipelineConfig:
 #: paper's ratios (as IQL on the target data alone), 37.8 keeping every generated transition
 #: (docs/RESULTS.md, stop 33); HalfCheetah's two dev tasks disagreed, so it keeps the paper's.
 CPU_KEEP_RATIOS = {"Hopper": {"keep_domain": 1.0, "keep_return": 1.0}}
+#: the cpu preset's synthetic rows per IQL batch per robot where its dev tasks chose another than the
+#: paper's equal batches: HalfCheetah's two dev tasks both scored best at 16 (friction-0.1: 17.7 at
+#: 256, 30.6 at 64, 33.7 at 16; gravity-0.5: 41.3, 40.5, 42.2; docs/RESULTS.md, stops 37-38).
+#: Hopper was not measured and keeps the paper's.
+CPU_SYNTHETIC_BATCH = {"HalfCheetah": 16}
 
 
 def preset_config(preset: str, task: str, seed: int = 0, device: str = "cpu") -> PipelineConfig:
@@ -170,6 +175,7 @@ def preset_config(preset: str, task: str, seed: int = 0, device: str = "cpu") ->
             # segments start at source + target states: unconditioned segments gather on the prior's
             # mode, and policies trained on them flipped (docs/RESULTS.md, stop 32)
             synthetic=SyntheticConfig(budget_transitions=200_000, first_stage="dynamics", start_states="source+target",
+                                      synthetic_batch=CPU_SYNTHETIC_BATCH.get(cedge.robot, 0),
                                       **CPU_KEEP_RATIOS.get(cedge.robot, {}), seed=seed),
             iql=dataclasses.replace(IQLConfig(), max_steps=30_000, seed=seed, **_iql_intervals(30_000, 6)),
             td3bc=TD3BCConfig(max_steps=30_000, seed=seed, **_iql_intervals(30_000, 6)),

@@ -134,6 +134,23 @@ def test_a_smaller_synthetic_batch_reaches_iql_and_marks_the_label(workspace):
         resolve_config(spec, ["synthetic.synthetic_batch=-1"])
 
 
+def test_the_cpu_preset_gives_halfcheetah_16_synthetic_rows_and_hopper_the_papers_equal_batches():
+    from cedge_agent.pipeline import RunSpec, resolve_config, run_label
+
+    cheetah = RunSpec(task="HalfCheetah-gravity-2.0", method="cedge-policy", preset="cpu")
+    cfg = resolve_config(cheetah)
+    assert cfg.synthetic.synthetic_batch == 16 and cfg.iql.batch_size == 256
+    assert run_label(cheetah, cfg) == "cedge-policy+dyn+data-starts+syn16"
+    assert cheetah.default_run_dir("runs", run_label(cheetah, cfg)).endswith("cedge-policy_dyn_data-starts_syn16-cpu-seed0")
+    # the paper's equal batches stay one override away, and unmarked
+    paper_share = resolve_config(cheetah, ["synthetic.synthetic_batch=0"])
+    assert run_label(cheetah, paper_share) == "cedge-policy+dyn+data-starts"
+    hopper = RunSpec(task="Hopper-gravity-0.5", method="cedge-policy", preset="cpu")
+    assert resolve_config(hopper).synthetic.synthetic_batch == 0
+    # other presets keep the paper's
+    assert resolve_config(RunSpec(task="HalfCheetah-gravity-2.0", method="cedge-policy", preset="quickstart")).synthetic.synthetic_batch == 0
+
+
 def test_quickstart_runs_the_policy_beside_the_planner_on_shared_energies(workspace, capsys):
     runs, cache = workspace / "qs-runs", workspace / "qs-priors"
     argv = ["--quickstart", "--preset", "smoke", "--threads", "2", "--runs-root", str(runs), "--prior-cache", str(cache)]
