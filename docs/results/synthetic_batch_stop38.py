@@ -1,7 +1,8 @@
 """Stop 38's CEDGE-Policy cells on HalfCheetah-gravity-0.5 (dev) and HalfCheetah-gravity-2.0 (held
 out), on their target-world medium data, beside IQL on the same data, from the committed run
 records (40 episodes each: the run's own 10 and 10 more for each of env seeds 1, 2, 3), with the
-synthetic data's target-dynamics errors; then stop 37's HalfCheetah-friction-0.1 shares.
+synthetic data's target-dynamics errors and the planners' 5 episodes; then stop 37's
+HalfCheetah-friction-0.1 shares.
 
     python3 docs/results/synthetic_batch_stop38.py
 
@@ -24,14 +25,32 @@ def report_stop38(task: str) -> None:
     print(task)
     present = {k: v for k, v in {**SHARES, **IQL}.items() if os.path.isdir(os.path.join(root, v))}
     print_scores(root, present, low=20)
+    shown = []
     for label, run in present.items():
         quality = json.load(open(os.path.join(root, run, "run.json"))).get("synthetic_quality")
-        if quality:
+        if quality and quality not in shown:  # runs that differ only in IQL's batches share their data
+            shown.append(quality)
             print(f"  {label}: target-dynamics RMSE source replayed / unguided / guided / guided + filtered "
                   + " / ".join(f"{quality[k]:.3f}" for k in QUALITY))
+
+
+PLANNERS = {"unguided planner": "cedge-planner-none-cpu-seed0", "CEDGE-Planner (+dyn)": "cedge-planner-cpu-seed0"}
+
+
+def report_planners(task: str) -> None:
+    """The planners' 5 deterministic episodes, mean and each."""
+    root = os.path.join(HERE, "runs_avx2zen3_stop38", task)
+    for label, run in PLANNERS.items():
+        path = os.path.join(root, run, "eval", "results.json")
+        if os.path.isfile(path):
+            scores = [float(x) for per_seed in json.load(open(path))["normalized_scores"] for x in per_seed]
+            print(f"{label:34s} {sum(scores) / len(scores):6.2f} over {len(scores)} episodes: "
+                  + " ".join(f"{x:.1f}" for x in scores))
 
 
 if __name__ == "__main__":
     for task in ("HalfCheetah-gravity-0.5", "HalfCheetah-gravity-2.0"):
         report_stop38(task)
+        report_planners(task)
     report("HalfCheetah-friction-0.1", os.path.join(HERE, "runs_avx2zen3_stop36", "HalfCheetah-friction-0.1"))
+    report_planners("HalfCheetah-friction-0.1")
