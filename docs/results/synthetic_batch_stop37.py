@@ -18,15 +18,14 @@ SHARES = {f"CEDGE-Policy, {n} synthetic + 256 target": f"cedge-policy{'' if n ==
 IQL = {"IQL source + target": "iql-source_target-cpu-seed0", "IQL target": "iql-target-cpu-seed0"}
 
 
-def report(task: str, iql_root: str) -> None:
-    root = os.path.join(HERE, "runs_avx2zen3_stop37", task)
+def report(task: str, iql_root: str, stop_dir: str = "runs_avx2zen3_stop37") -> None:
+    """The shares' scores from `stop_dir`, then IQL's from `iql_root`; runs not recorded are skipped."""
+    root = os.path.join(HERE, stop_dir, task)
     print(task)
     print_scores(root, {k: v for k, v in SHARES.items() if os.path.isdir(os.path.join(root, v))}, low=20)
     print_scores(iql_root, {k: v for k, v in IQL.items() if os.path.isdir(os.path.join(iql_root, v))}, low=20)
 
 
 if __name__ == "__main__":
+    # the gravity tasks' stop-37 records were lost; synthetic_batch_stop38.py prints their rerun
     report("HalfCheetah-friction-0.1", os.path.join(HERE, "runs_avx2zen3_stop36", "HalfCheetah-friction-0.1"))
-    for task in ("HalfCheetah-gravity-0.5", "HalfCheetah-gravity-2.0"):
-        if os.path.isdir(os.path.join(HERE, "runs_avx2zen3_stop37", task)):
-            report(task, os.path.join(HERE, "runs_avx2zen3_stop37", task))

@@ -13,8 +13,8 @@ is the paper's and the default).
 import json
 import os
 
-from heldout_stop34 import HERE, print_scores
-from synthetic_batch_stop37 import IQL, SHARES, report
+from heldout_stop34 import HERE
+from synthetic_batch_stop37 import SHARES, report
 
 QUALITY = ("source_replayed_dynamics_rmse", "unguided_dynamics_rmse", "guided_dynamics_rmse",
            "guided_filtered_dynamics_rmse")
@@ -22,11 +22,11 @@ QUALITY = ("source_replayed_dynamics_rmse", "unguided_dynamics_rmse", "guided_dy
 
 def report_stop38(task: str) -> None:
     root = os.path.join(HERE, "runs_avx2zen3_stop38", task)
-    print(task)
-    present = {k: v for k, v in {**SHARES, **IQL}.items() if os.path.isdir(os.path.join(root, v))}
-    print_scores(root, present, low=20)
+    report(task, root, stop_dir="runs_avx2zen3_stop38")
     shown = []
-    for label, run in present.items():
+    for label, run in SHARES.items():
+        if not os.path.isdir(os.path.join(root, run)):
+            continue
         quality = json.load(open(os.path.join(root, run, "run.json"))).get("synthetic_quality")
         if quality and quality not in shown:  # runs that differ only in IQL's batches share their data
             shown.append(quality)
