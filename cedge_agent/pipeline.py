@@ -48,6 +48,7 @@ from cedge_agent.validation import SEED, boolean, check_fields, integer, one_of,
 METHODS = ("cedge-planner", "cedge-policy", "diffuser", "iql", "td3bc", "dara", "bosa", "mobody")
 GUIDANCE_CHOICES = ("all", "none", "domain", "return", "policy")
 DATA_CHOICES = ("source", "target", "source+target")
+PRIOR_DATA_CHOICES = ("source", "source+target")  # PipelineConfig.prior_data
 PRESETS = ("paper", "cpu", "quickstart", "smoke")
 
 
@@ -114,9 +115,15 @@ class PipelineConfig:
     # The planner executes this many actions of each chosen segment before planning again
     # (1 = every step, the paper's MPC).
     planner_replan_every: int = 1
+    # What CEDGE's prior trains on: "source" (the paper's: one prior per robot, every target steered
+    # at sampling time) or "source+target" (one prior per target, as the Diffuser baseline's, which
+    # always trains on both: on HalfCheetah-friction-0.1 Diffuser planned at 24.1 on such a prior where
+    # every planner on the source prior stayed near 9.4; docs/RESULTS.md, stop 39).
+    prior_data: str = "source"
 
     def __post_init__(self) -> None:
-        check_fields(self, {"iql_reward_normalization": boolean, "planner_replan_every": integer(1, 1024)})
+        check_fields(self, {"iql_reward_normalization": boolean, "planner_replan_every": integer(1, 1024),
+                            "prior_data": one_of(*PRIOR_DATA_CHOICES)})
         if self.planner_replan_every > self.cedge.prior.horizon:
             raise ValueError(f"PipelineConfig: planner_replan_every {self.planner_replan_every} exceeds the plan's "
                              f"horizon cedge.prior.horizon={self.cedge.prior.horizon}; a plan holds that many actions")
@@ -124,6 +131,8 @@ class PipelineConfig:
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["cedge"] = self.cedge.to_dict()  # its later fields at their defaults left out: records keep their hashes
+        if d["prior_data"] == "source":  # likewise
+            del d["prior_data"]
         return d
 
 
@@ -422,14 +431,15 @@ def run_label(spec: RunSpec, config: PipelineConfig) -> str:
     "+target-starts" / "+data-starts" where its synthetic segments start at real states and "+source"
     where its IQL also trains on the source data, so reports never pool runs made with and without
     these additions to the paper's method; "+synN" where IQL's batches hold N synthetic rows rather than
-    iql.batch_size."""
+    iql.batch_size; "+st-prior" where CEDGE's prior trains on source + target data."""
     policy = spec.method == "cedge-policy"
     starts = START_STATE_MARKS[config.synthetic.start_states] if policy else ""
     downstream = DOWNSTREAM_MARKS[config.synthetic.downstream] if policy else ""
     share = config.synthetic.synthetic_batch
     if policy and share not in (0, config.iql.batch_size):
         downstream += f"+syn{share}"
-    return spec.label + ("+dyn" if uses_dynamics_model(spec, config) else "") + starts + downstream
+    prior = "+st-prior" if spec.method != "diffuser" and config.prior_data == "source+target" else ""
+    return spec.label + ("+dyn" if uses_dynamics_model(spec, config) else "") + prior + starts + downstream
 
 
 def _without_dynamics(config: PipelineConfig) -> PipelineConfig:
@@ -606,7 +616,7 @@ class Pipeline:
 
     def stage_prior(self) -> tuple[dict, bool]:
         source, target = self.datasets()
-        with_target = self.spec.method == "diffuser"
+        with_target = self.spec.method == "diffuser" or self.config.prior_data == "source+target"
         data = _merge(source, target) if with_target else source
         hashes = [source.metadata["content_sha256"]] + ([target.metadata["content_sha256"]] if with_target else [])
         key = prior_key(self.config, self.robot, hashes)
@@ -844,7 +854,7 @@ STAGES: dict[str, tuple[str, ...]] = {
 # The config sections each stage reads: a run's identity is the sections of its stages, so a setting
 # of another method (or a section added for one) never makes an existing run "another run".
 STAGE_SECTIONS: dict[str, tuple[str, ...]] = {
-    "data": ("data",), "prior": ("cedge",), "energies": ("cedge",), "planner": ("cedge", "planner_replan_every"),
+    "data": ("data",), "prior": ("cedge", "prior_data"), "energies": ("cedge",), "planner": ("cedge", "planner_replan_every"),
     "reward": ("reward",), "synthetic": ("cedge", "synthetic"), "iql": ("iql", "iql_reward_normalization"),
     "td3bc": ("td3bc",), "dara": ("dara",), "bosa": ("bosa",), "mobody": ("mobody", "dara"), "evaluate": ("eval",),
 }

@@ -134,6 +134,27 @@ def test_a_smaller_synthetic_batch_reaches_iql_and_marks_the_label(workspace):
         resolve_config(spec, ["synthetic.synthetic_batch=-1"])
 
 
+def test_a_source_target_prior_for_cedge_is_diffusers_cache_entry_and_marks_the_label(workspace):
+    from cedge_agent.pipeline import RunSpec, resolve_config, run_identity, run_label
+
+    _, diffuser = _train(workspace, "diffuser", "--no-eval", run_name="diffuser-for-prior")
+    _, planner = _train(workspace, "cedge-planner", "--no-eval", "--set", "prior_data=source+target",
+                        run_name="planner-st-prior")
+    # the same prior config on the same two datasets: one cached prior, trained once
+    assert planner["stages"]["prior"]["outputs"]["dir"] == diffuser["stages"]["prior"]["outputs"]["dir"]
+    assert "source_target" in planner["stages"]["prior"]["outputs"]["dir"]
+    assert planner["stages"]["prior"]["reused"] is True
+    assert planner["label"] == "cedge-planner+st-prior"
+    spec = RunSpec(task=TASK, method="cedge-planner", preset="smoke")
+    default = resolve_config(spec)
+    assert default.prior_data == "source" and "prior_data" not in default.to_dict()  # old records keep their hashes
+    st = resolve_config(spec, ["prior_data=source+target"])
+    assert run_identity("cedge-planner", st.to_dict()) != run_identity("cedge-planner", default.to_dict())
+    assert run_label(RunSpec(task=TASK, method="diffuser", preset="smoke"), st) == "diffuser"  # always on both
+    with pytest.raises(ValueError, match="prior_data must be one of 'source', 'source\\+target'"):
+        resolve_config(spec, ["prior_data=target"])
+
+
 def test_the_cpu_preset_gives_halfcheetah_16_synthetic_rows_and_hopper_the_papers_equal_batches():
     from cedge_agent.pipeline import RunSpec, resolve_config, run_label
 
