@@ -147,9 +147,10 @@ class PipelineConfig:
 CPU_KEEP_RATIOS = {"Hopper": {"keep_domain": 1.0, "keep_return": 1.0}}
 #: the cpu preset's synthetic rows per IQL batch per robot where its dev tasks chose another than the
 #: paper's equal batches: HalfCheetah's two dev tasks both scored best at 16 (friction-0.1: 17.7 at
-#: 256, 30.6 at 64, 33.7 at 16; gravity-0.5: 41.3, 40.5, 42.2; docs/RESULTS.md, stops 37-38).
-#: Hopper was not measured and keeps the paper's.
-CPU_SYNTHETIC_BATCH = {"HalfCheetah": 16}
+#: 256, 30.6 at 64, 33.7 at 16; gravity-0.5: 41.3, 40.5, 42.2; docs/RESULTS.md, stops 37-38), and
+#: Hopper-gravity-0.5 scored 69.5 at 16 against 11.9 at 256 (stop 39). Walker2d and Ant were not
+#: measured and keep the paper's.
+CPU_SYNTHETIC_BATCH = {"HalfCheetah": 16, "Hopper": 16}
 
 
 def preset_config(preset: str, task: str, seed: int = 0, device: str = "cpu") -> PipelineConfig:

@@ -155,7 +155,7 @@ def test_a_source_target_prior_for_cedge_is_diffusers_cache_entry_and_marks_the_
         resolve_config(spec, ["prior_data=target"])
 
 
-def test_the_cpu_preset_gives_halfcheetah_16_synthetic_rows_and_hopper_the_papers_equal_batches():
+def test_the_cpu_preset_gives_halfcheetah_and_hopper_16_synthetic_rows_and_walker2d_the_papers_equal_batches():
     from cedge_agent.pipeline import RunSpec, resolve_config, run_label
 
     cheetah = RunSpec(task="HalfCheetah-gravity-2.0", method="cedge-policy", preset="cpu")
@@ -167,7 +167,10 @@ def test_the_cpu_preset_gives_halfcheetah_16_synthetic_rows_and_hopper_the_paper
     paper_share = resolve_config(cheetah, ["synthetic.synthetic_batch=0"])
     assert run_label(cheetah, paper_share) == "cedge-policy+dyn+data-starts"
     hopper = RunSpec(task="Hopper-gravity-0.5", method="cedge-policy", preset="cpu")
-    assert resolve_config(hopper).synthetic.synthetic_batch == 0
+    assert resolve_config(hopper).synthetic.synthetic_batch == 16
+    assert run_label(hopper, resolve_config(hopper)) == "cedge-policy+dyn+data-starts+syn16"
+    walker = RunSpec(task="Walker2d-gravity-0.5", method="cedge-policy", preset="cpu")  # not measured
+    assert resolve_config(walker).synthetic.synthetic_batch == 0
     # other presets keep the paper's
     assert resolve_config(RunSpec(task="HalfCheetah-gravity-2.0", method="cedge-policy", preset="quickstart")).synthetic.synthetic_batch == 0
 
