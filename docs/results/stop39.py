@@ -1,7 +1,8 @@
 """Stop 39's cells from the committed run records: Diffuser (its own source + target prior, guided
 and ranked by its return-to-go value) on the HalfCheetah tasks' target-world medium data beside
 stop 38's planners on the same data (5 deterministic episodes each; HalfCheetah-gravity-2.0's
-Diffuser was not rerun on these data), and CEDGE-Policy on
+Diffuser was not rerun on these data), CEDGE-Planner over a prior trained on source + target data
+(`--set prior_data=source+target`, the Diffuser run's prior reused), and CEDGE-Policy on
 Hopper-gravity-0.5 with 16 synthetic rows per IQL batch beside stop 36's runs on the same target
 data (40 episodes each: the run's own 10 and 10 more for each of env seeds 1, 2, 3).
 
@@ -16,7 +17,8 @@ from synthetic_batch_stop37 import IQL, SHARES
 
 PLANNERS = {"unguided planner": ("runs_avx2zen3_stop38", "cedge-planner-none-cpu-seed0"),
             "CEDGE-Planner (+dyn)": ("runs_avx2zen3_stop38", "cedge-planner-cpu-seed0"),
-            "Diffuser (source + target prior, value)": ("runs_avx2zen3_stop39", "diffuser-cpu-seed0")}
+            "Diffuser (source + target prior, value)": ("runs_avx2zen3_stop39", "diffuser-cpu-seed0"),
+            "CEDGE-Planner (+dyn, source + target prior)": ("runs_avx2zen3_stop39", "cedge-planner-st-prior-cpu-seed0")}
 # HalfCheetah-friction-0.1's CEDGE-Planner on these data is stop 36's run (its label still named +dyn)
 ELSEWHERE = {("HalfCheetah-friction-0.1", "CEDGE-Planner (+dyn)"): ("runs_avx2zen3_stop36", "cedge-planner_dyn-cpu-seed0")}
 
@@ -29,7 +31,7 @@ def report_planners(task: str) -> None:
         path = os.path.join(HERE, stop_dir, task, run, "eval", "results.json")
         if os.path.isfile(path):
             scores = [float(x) for per_seed in json.load(open(path))["normalized_scores"] for x in per_seed]
-            print(f"  {label:40s} {sum(scores) / len(scores):6.2f} over {len(scores)} episodes: "
+            print(f"  {label:44s} {sum(scores) / len(scores):6.2f} over {len(scores)} episodes: "
                   + " ".join(f"{x:.1f}" for x in scores))
 
 
