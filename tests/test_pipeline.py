@@ -451,6 +451,7 @@ def test_dynamics_pull_marks_the_label_and_run_dir_and_the_none_ablation_turns_i
     assert diffuser.cedge.guidance.dynamics_pull == 0.0 and not diffuser.cedge.energy.dynamics
     assert diffuser.cedge.guidance.dynamics_rollout == 0.0
     policy = RunSpec(task="Hopper-gravity-0.5", method="cedge-policy", preset="cpu")
-    assert run_label(policy, resolve_config(policy)) == "cedge-policy+dyn+data-starts"
-    e4_only = resolve_config(policy, off + ["synthetic.start_states=noise"])
+    paper_share = ["synthetic.synthetic_batch=0"]  # the cpu preset's +syn16 left out of these labels
+    assert run_label(policy, resolve_config(policy, paper_share)) == "cedge-policy+dyn+data-starts"
+    e4_only = resolve_config(policy, off + ["synthetic.start_states=noise"] + paper_share)
     assert run_label(policy, e4_only) == "cedge-policy+dyn"  # the E4 filter alone uses the model too
