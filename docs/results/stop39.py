@@ -1,7 +1,6 @@
 """Stop 39's cells from the committed run records: Diffuser (its own source + target prior, guided
 and ranked by its return-to-go value) on the HalfCheetah tasks' target-world medium data beside
-stop 38's planners on the same data (5 deterministic episodes each; HalfCheetah-gravity-2.0's
-Diffuser was not rerun on these data), CEDGE-Planner over a prior trained on source + target data
+stop 38's planners on the same data (5 deterministic episodes each), CEDGE-Planner over a prior trained on source + target data
 (`--set prior_data=source+target`, the Diffuser run's prior reused), and CEDGE-Policy on
 Hopper-gravity-0.5 with 16 synthetic rows per IQL batch beside stop 36's runs on the same target
 data (40 episodes each: the run's own 10 and 10 more for each of env seeds 1, 2, 3).
