@@ -8,11 +8,11 @@ data (40 episodes each: the run's own 10 and 10 more for each of env seeds 1, 2,
     python3 docs/results/stop39.py
 """
 
-import json
 import os
 
 from heldout_stop34 import HERE, print_scores
 from synthetic_batch_stop37 import IQL, SHARES
+from synthetic_batch_stop38 import print_planner
 
 PLANNERS = {"unguided planner": ("runs_avx2zen3_stop38", "cedge-planner-none-cpu-seed0"),
             "CEDGE-Planner (+dyn)": ("runs_avx2zen3_stop38", "cedge-planner-cpu-seed0"),
@@ -27,11 +27,7 @@ def report_planners(task: str) -> None:
     print(task)
     for label, where in PLANNERS.items():
         stop_dir, run = ELSEWHERE.get((task, label), where)
-        path = os.path.join(HERE, stop_dir, task, run, "eval", "results.json")
-        if os.path.isfile(path):
-            scores = [float(x) for per_seed in json.load(open(path))["normalized_scores"] for x in per_seed]
-            print(f"  {label:44s} {sum(scores) / len(scores):6.2f} over {len(scores)} episodes: "
-                  + " ".join(f"{x:.1f}" for x in scores))
+        print_planner("  " + label, os.path.join(HERE, stop_dir, task, run), width=46)
 
 
 if __name__ == "__main__":

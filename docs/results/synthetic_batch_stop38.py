@@ -37,15 +37,20 @@ def report_stop38(task: str) -> None:
 PLANNERS = {"unguided planner": "cedge-planner-none-cpu-seed0", "CEDGE-Planner (+dyn)": "cedge-planner-cpu-seed0"}
 
 
+def print_planner(label: str, run_dir: str, width: int = 34) -> None:
+    """A planner run's deterministic episodes, mean and each; a run not recorded is skipped."""
+    path = os.path.join(run_dir, "eval", "results.json")
+    if os.path.isfile(path):
+        scores = [float(x) for per_seed in json.load(open(path))["normalized_scores"] for x in per_seed]
+        print(f"{label:{width}s} {sum(scores) / len(scores):6.2f} over {len(scores)} episodes: "
+              + " ".join(f"{x:.1f}" for x in scores))
+
+
 def report_planners(task: str) -> None:
     """The planners' 5 deterministic episodes, mean and each."""
     root = os.path.join(HERE, "runs_avx2zen3_stop38", task)
     for label, run in PLANNERS.items():
-        path = os.path.join(root, run, "eval", "results.json")
-        if os.path.isfile(path):
-            scores = [float(x) for per_seed in json.load(open(path))["normalized_scores"] for x in per_seed]
-            print(f"{label:34s} {sum(scores) / len(scores):6.2f} over {len(scores)} episodes: "
-                  + " ".join(f"{x:.1f}" for x in scores))
+        print_planner(label, os.path.join(root, run))
 
 
 if __name__ == "__main__":
