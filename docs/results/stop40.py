@@ -41,12 +41,15 @@ def report_halfcheetah(task: str) -> None:
         print_quality(os.path.join(root, next(iter(recorded.values()))))
     # stop 38's share runs (gravity-0.5) and stop 37's (friction-0.1), and IQL on the same target data
     stop38 = os.path.join(HERE, "runs_avx2zen3_stop38", task)
-    if os.path.isdir(os.path.join(stop38, SOURCE_PRIOR_POLICY[next(iter(SOURCE_PRIOR_POLICY))])):
-        print_scores(stop38, SOURCE_PRIOR_POLICY, low=20)
-        print_scores(stop38, IQL, low=20)
+    source_run = next(iter(SOURCE_PRIOR_POLICY.values()))
+    if os.path.isdir(os.path.join(stop38, source_run)):
+        policy_root, iql_root = stop38, stop38
     else:
-        print_scores(os.path.join(HERE, "runs_avx2zen3_stop37", task), SOURCE_PRIOR_POLICY, low=20)
-        print_scores(os.path.join(HERE, "runs_avx2zen3_stop36", task), IQL, low=20)
+        policy_root = os.path.join(HERE, "runs_avx2zen3_stop37", task)
+        iql_root = os.path.join(HERE, "runs_avx2zen3_stop36", task)
+    print_scores(policy_root, SOURCE_PRIOR_POLICY, low=20)
+    print_quality(os.path.join(policy_root, source_run))
+    print_scores(iql_root, IQL, low=20)
 
 
 if __name__ == "__main__":
