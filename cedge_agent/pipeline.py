@@ -151,6 +151,13 @@ CPU_KEEP_RATIOS = {"Hopper": {"keep_domain": 1.0, "keep_return": 1.0}}
 #: Hopper-gravity-0.5 scored 69.5 at 16 against 11.9 at 256 (stop 39). Walker2d and Ant were not
 #: measured and keep the paper's.
 CPU_SYNTHETIC_BATCH = {"HalfCheetah": 16, "Hopper": 16}
+#: the cpu preset's prior for CEDGE-Planner (guided, and its unguided ablation) per robot where its
+#: dev tasks chose another than the paper's source prior: on HalfCheetah's two dev tasks the planner
+#: over a source + target prior scored 26.1 and 49.6 against 9.3 and 48.8 over the source prior, above
+#: Diffuser (24.1, 47.7) and the unguided planner over the same prior (9.4, 48.9); docs/RESULTS.md,
+#: stops 39-40. CEDGE-Policy keeps the source prior (42.7 / 32.7 over source + target against 42.2 /
+#: 33.7); Hopper, Walker2d and Ant were not measured and keep the paper's.
+CPU_PLANNER_PRIOR_DATA = {"HalfCheetah": "source+target"}
 
 
 def preset_config(preset: str, task: str, seed: int = 0, device: str = "cpu") -> PipelineConfig:
@@ -452,9 +459,11 @@ def _without_dynamics(config: PipelineConfig) -> PipelineConfig:
 
 def resolve_config(spec: RunSpec, overrides: list[str] | None = None, config_file: str | None = None,
                    device: str = "cpu") -> PipelineConfig:
-    """Preset (for ``device``), then the method's guidance choice, then a config file's values, then
-    the user's overrides."""
+    """Preset (for ``device``; at the cpu preset CEDGE-Planner's prior per robot), then the method's
+    guidance choice, then a config file's values, then the user's overrides."""
     config = preset_config(spec.preset, spec.task, spec.seed, device)
+    if spec.preset == "cpu" and spec.method == "cedge-planner":
+        config = dataclasses.replace(config, prior_data=CPU_PLANNER_PRIOR_DATA.get(config.cedge.robot, "source"))
     g = config.cedge.guidance
     if spec.method == "diffuser":
         g = diffuser_guidance(config.cedge.robot, g)

@@ -423,6 +423,27 @@ def test_start_states_mark_the_policys_label_and_run_dir_only():
         resolve_config(policy, ["synthetic.downstream=source"])
 
 
+def test_the_cpu_preset_plans_over_a_source_target_prior_on_halfcheetah_only_and_policies_keep_the_source_prior():
+    from cedge_agent.pipeline import RunSpec, resolve_config, run_label
+
+    def prior_data(task, method, guidance="all", preset="cpu", overrides=()):
+        return resolve_config(RunSpec(task=task, method=method, guidance=guidance, preset=preset), list(overrides)).prior_data
+
+    # chosen on HalfCheetah's dev tasks; the unguided ablation plans over the same prior as the guided planner
+    for task in ("HalfCheetah-gravity-0.5", "HalfCheetah-friction-0.1", "HalfCheetah-gravity-2.0"):
+        assert prior_data(task, "cedge-planner") == prior_data(task, "cedge-planner", "none") == "source+target"
+        assert prior_data(task, "cedge-policy") == "source"
+    for task in ("Hopper-gravity-0.5", "Walker2d-gravity-0.5", "Ant-gravity-0.5"):  # not measured: the paper's
+        assert prior_data(task, "cedge-planner") == "source"
+    for preset in ("paper", "quickstart", "smoke"):  # only the cpu preset departs from the paper's prior
+        assert prior_data("HalfCheetah-gravity-0.5", "cedge-planner", preset=preset) == "source"
+    # the user's override still wins, and the label says which prior a run planned over
+    spec = RunSpec(task="HalfCheetah-gravity-0.5", method="cedge-planner", preset="cpu")
+    assert prior_data(spec.task, spec.method, overrides=["prior_data=source"]) == "source"
+    assert run_label(spec, resolve_config(spec, ["prior_data=source"])) == "cedge-planner+dyn"
+    assert "prior_data" not in resolve_config(spec, ["prior_data=source"]).to_dict()
+
+
 def test_dynamics_pull_marks_the_label_and_run_dir_and_the_none_ablation_turns_it_off():
     from cedge_agent.pipeline import RunSpec, resolve_config, run_label
 
@@ -430,18 +451,18 @@ def test_dynamics_pull_marks_the_label_and_run_dir_and_the_none_ablation_turns_i
     spec = RunSpec(task="HalfCheetah-gravity-0.5", method="cedge-planner", preset="cpu")
     cfg = resolve_config(spec, pull)
     assert cfg.cedge.guidance.dynamics_pull == 0.5 and cfg.cedge.energy.dynamics
-    assert run_label(spec, cfg) == "cedge-planner+dyn"
-    assert spec.default_run_dir("runs", run_label(spec, cfg)).endswith("cedge-planner_dyn-cpu-seed0")
-    assert run_label(spec, resolve_config(spec, ["cedge.guidance.dynamics_pull=0"])) == "cedge-planner"
+    assert run_label(spec, cfg) == "cedge-planner+dyn+st-prior"  # the cpu preset's HalfCheetah planner prior
+    assert spec.default_run_dir("runs", run_label(spec, cfg)).endswith("cedge-planner_dyn_st-prior-cpu-seed0")
+    assert run_label(spec, resolve_config(spec, ["cedge.guidance.dynamics_pull=0"])) == "cedge-planner+st-prior"
     roll = ["cedge.guidance.dynamics_pull=0", "cedge.guidance.dynamics_rollout=1"]
-    assert run_label(spec, resolve_config(spec, roll)) == "cedge-planner+dyn"  # the rollout alone uses the model
+    assert run_label(spec, resolve_config(spec, roll)) == "cedge-planner+dyn+st-prior"  # the rollout alone uses the model
     off = ["cedge.guidance.dynamics_pull=0", "cedge.guidance.dynamics_rollout=0"]
     iql = RunSpec(task="HalfCheetah-gravity-0.5", method="iql", preset="cpu")
     assert run_label(iql, resolve_config(iql, pull)) == "iql[source+target]"
     # the cpu preset pulls; its unguided ablation and the Diffuser baseline do not (nor train the model)
     none = RunSpec(task="HalfCheetah-gravity-0.5", method="cedge-planner", guidance="none", preset="cpu")
     cfg_none = resolve_config(none)
-    assert cfg_none.cedge.guidance.dynamics_pull == 0.0 and run_label(none, cfg_none) == "cedge-planner[none]"
+    assert cfg_none.cedge.guidance.dynamics_pull == 0.0 and run_label(none, cfg_none) == "cedge-planner[none]+st-prior"
     assert cfg_none.cedge.guidance.dynamics_rollout == 0.0
     assert not cfg_none.cedge.energy.dynamics and cfg_none.synthetic.first_stage == "domain"
     with pytest.raises(ValueError, match="need the target dynamics model"):
