@@ -1,6 +1,6 @@
 """Stop 40's cells from the committed run records: the Hopper-gravity-0.5 planners on its
 target-world medium data (5 deterministic episodes each), the unguided planner over the source +
-target prior on the HalfCheetah dev tasks beside stop 39's planners, and CEDGE-Policy over that
+target prior on the HalfCheetah tasks beside stop 39's planners, and CEDGE-Policy over that
 prior (16 synthetic rows, the cpu preset's share) beside stop 38's runs on the same target data
 (40 episodes each: the run's own 10 and 10 more for each of env seeds 1, 2, 3).
 
@@ -55,6 +55,10 @@ def report_halfcheetah(task: str) -> None:
 if __name__ == "__main__":
     for task in ("HalfCheetah-gravity-0.5", "HalfCheetah-friction-0.1"):
         report_halfcheetah(task)
+    task = "HalfCheetah-gravity-2.0"  # held out: the planners as the cpu preset now resolves, unchanged
+    report_stop39_planners(task)
+    print_planner("  unguided planner (source + target prior)",
+                  os.path.join(STOP40, task, "cedge-planner-none-st-prior-cpu-seed0"), width=46)
     task = "Hopper-gravity-0.5"
     print(task, "(target data 48.8)")
     for label, run in HOPPER_PLANNERS.items():
