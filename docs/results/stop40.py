@@ -2,7 +2,8 @@
 target-world medium data (5 deterministic episodes each), the unguided planner over the source +
 target prior on the HalfCheetah tasks beside stop 39's planners, and CEDGE-Policy over that
 prior (16 synthetic rows, the cpu preset's share) beside stop 38's runs on the same target data
-(40 episodes each: the run's own 10 and 10 more for each of env seeds 1, 2, 3).
+(40 episodes each: the run's own 10 and 10 more for each of env seeds 1, 2, 3), and CEDGE-Policy on
+the held-out Hopper-friction-2.0 at the cpu preset as it now resolves there.
 
     python3 docs/results/stop40.py
 """
@@ -63,3 +64,11 @@ if __name__ == "__main__":
     print(task, "(target data 48.8)")
     for label, run in HOPPER_PLANNERS.items():
         print_planner("  " + label, os.path.join(STOP40, task, run), width=46)
+    task = "Hopper-friction-2.0"  # held out: CEDGE-Policy at the cpu preset as it now resolves (+syn16)
+    print(task, "(target data 11.1)")
+    root = os.path.join(STOP40, task)
+    print_scores(root, {"CEDGE-Policy, 16 synthetic, source prior": "cedge-policy-syn16-cpu-seed0"}, low=20)
+    print_quality(os.path.join(root, "cedge-policy-syn16-cpu-seed0"))
+    stop35 = os.path.join(HERE, "runs_avx2zen3_stop35", task)
+    print_scores(stop35, {"CEDGE-Policy, 256 synthetic (stop 35)": "cedge-policy_dyn_data-starts-cpu-seed0"}, low=20)
+    print_scores(stop35, IQL, low=20)
