@@ -446,8 +446,13 @@ def run_label(spec: RunSpec, config: PipelineConfig) -> str:
     share = config.synthetic.synthetic_batch
     if policy and share not in (0, config.iql.batch_size):
         downstream += f"+syn{share}"
-    prior = "+st-prior" if spec.method != "diffuser" and config.prior_data == "source+target" else ""
+    prior = "+st-prior" if spec.method != "diffuser" and prior_trains_on_target(spec, config) else ""  # Diffuser's always does
     return spec.label + ("+dyn" if uses_dynamics_model(spec, config) else "") + prior + starts + downstream
+
+
+def prior_trains_on_target(spec: RunSpec, config: PipelineConfig) -> bool:
+    """Whether the run's prior trains on source + target data (Diffuser's always; CEDGE's by prior_data)."""
+    return spec.method == "diffuser" or config.prior_data == "source+target"
 
 
 def _without_dynamics(config: PipelineConfig) -> PipelineConfig:
@@ -626,7 +631,7 @@ class Pipeline:
 
     def stage_prior(self) -> tuple[dict, bool]:
         source, target = self.datasets()
-        with_target = self.spec.method == "diffuser" or self.config.prior_data == "source+target"
+        with_target = prior_trains_on_target(self.spec, self.config)
         data = _merge(source, target) if with_target else source
         hashes = [source.metadata["content_sha256"]] + ([target.metadata["content_sha256"]] if with_target else [])
         key = prior_key(self.config, self.robot, hashes)

@@ -14,7 +14,7 @@ import os
 from heldout_stop34 import HERE, print_scores
 from stop39 import report_planners as report_stop39_planners
 from synthetic_batch_stop37 import IQL
-from synthetic_batch_stop38 import QUALITY, print_planner
+from synthetic_batch_stop38 import print_planner, quality_line
 
 STOP40 = os.path.join(HERE, "runs_avx2zen3_stop40")
 HOPPER_PLANNERS = {"unguided planner (source prior)": "cedge-planner-none-cpu-seed0",
@@ -27,8 +27,7 @@ def print_quality(run_dir: str) -> None:
     """The synthetic data's target-dynamics RMSE as the run recorded it."""
     quality = json.load(open(os.path.join(run_dir, "run.json"))).get("synthetic_quality")
     if quality:
-        print("    target-dynamics RMSE source replayed / unguided / guided / guided + filtered "
-              + " / ".join(f"{quality[k]:.3f}" for k in QUALITY))
+        print("    " + quality_line(quality))
 
 
 def report_halfcheetah(task: str) -> None:

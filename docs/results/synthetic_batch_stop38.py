@@ -20,6 +20,12 @@ QUALITY = ("source_replayed_dynamics_rmse", "unguided_dynamics_rmse", "guided_dy
            "guided_filtered_dynamics_rmse")
 
 
+def quality_line(quality: dict) -> str:
+    """A run's recorded synthetic_quality as one line."""
+    return ("target-dynamics RMSE source replayed / unguided / guided / guided + filtered "
+            + " / ".join(f"{quality[k]:.3f}" for k in QUALITY))
+
+
 def report_stop38(task: str) -> None:
     root = os.path.join(HERE, "runs_avx2zen3_stop38", task)
     report(task, root, stop_dir="runs_avx2zen3_stop38")
@@ -30,8 +36,7 @@ def report_stop38(task: str) -> None:
         quality = json.load(open(os.path.join(root, run, "run.json"))).get("synthetic_quality")
         if quality and quality not in shown:  # runs that differ only in IQL's batches share their data
             shown.append(quality)
-            print(f"  {label}: target-dynamics RMSE source replayed / unguided / guided / guided + filtered "
-                  + " / ".join(f"{quality[k]:.3f}" for k in QUALITY))
+            print(f"  {label}: {quality_line(quality)}")
 
 
 PLANNERS = {"unguided planner": "cedge-planner-none-cpu-seed0", "CEDGE-Planner (+dyn)": "cedge-planner-cpu-seed0"}
