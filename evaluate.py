@@ -4,6 +4,7 @@
     python evaluate.py --run runs/HalfCheetah-gravity-0.5/cedge-policy_dyn_data-starts_syn16-cpu-seed0
     python evaluate.py --model policy.zip --task HalfCheetah-gravity-0.5 --episodes 10 --seeds 0 1 2
     python evaluate.py --model RUN/planner --task Walker2d-gravity-0.5 --episodes 5 --seeds 0 --processes 2
+    python evaluate.py --model RUN/planner --task Hopper-gravity-0.5 --episodes 5 --seeds 0 --max-episode-steps 300
     python evaluate.py report runs/            # markdown table + plot of every evaluated run
 
 A model is any Stable-Baselines3 zip (SAC, TD3, DDPG, PPO, A2C) or a CEDGE planner directory.
@@ -49,13 +50,13 @@ def _evaluate(args) -> int:
                              "there anyway (its results then go to eval-TASK/, never over the run's own)")
         label = record.get("label")
         # the run's own results stay its own: another task's go to a directory of their own
-        out_dir = args.out or os.path.join(args.run, "eval" if task == own_task else f"eval-{task}")
+        out_dir = args.out or os.path.join(args.run, ("eval" if task == own_task else f"eval-{task}") + _cut_mark(args))
         run_dir = args.run
     else:
         if not args.model or not args.task:
             raise ValueError("pass --run DIR, or --model PATH together with --task ID")
         model_path, task, label = args.model, resolve_task_id(args.task), os.path.basename(os.path.normpath(args.model))
-        out_dir = args.out or os.path.join(os.path.dirname(os.path.abspath(args.model)), "eval")
+        out_dir = args.out or os.path.join(os.path.dirname(os.path.abspath(args.model)), "eval" + _cut_mark(args))
     if os.path.exists(out_dir) and not os.path.isdir(out_dir):
         raise ValueError(f"--out {out_dir} is a file; results go to a directory (results.json, results.csv)")
     agent = load_agent(model_path, device=device, processes=args.processes)
@@ -63,9 +64,12 @@ def _evaluate(args) -> int:
     # a read-only run (a shared or committed one, results going to --out) is evaluated without its lock
     lockable = run_dir is not None and os.access(run_dir, os.W_OK)
     with exclusive_run(run_dir, "evaluate.py") if lockable else contextlib.nullcontext():
+        cut = {"max_episode_steps": args.max_episode_steps} if args.max_episode_steps else None
         result = evaluate(agent, task, episodes=args.episodes, seeds=args.seeds, n_envs=args.n_envs,
-                          deterministic=not args.stochastic)
+                          deterministic=not args.stochastic, env_kwargs=cut)
         result.extra = {"label": label, "agent": model_path}
+        if cut:
+            result.extra.update(cut)
         if args.processes > 1:
             result.extra["processes"] = args.processes  # actions match one process's to rounding only
         json_path, csv_path = result.save(out_dir)
@@ -74,7 +78,15 @@ def _evaluate(args) -> int:
     for seed, scores in zip(result.seeds, result.normalized_scores):
         print(f"seed {seed}: normalized score {sum(scores) / len(scores):.1f} over {len(scores)} episodes")
     print(f"{result.task}: {result.mean_score:.1f} ± {result.std_score:.1f} (std over seeds); wrote {json_path} and {csv_path}")
+    if args.max_episode_steps:
+        print(f"episodes cut at {args.max_episode_steps} steps: each score counts only the reward of those steps, "
+              "so it is not comparable with full episodes (on tasks whose reward per step is positive, a lower bound)")
     return 0
+
+
+def _cut_mark(args) -> str:
+    """Results of episodes cut short go to a directory of their own, never over a run's full evaluation."""
+    return f"-max{args.max_episode_steps}steps" if args.max_episode_steps else ""
 
 
 def _report(args) -> int:
@@ -112,6 +124,9 @@ def main(argv=None) -> int:
         p.add_argument("--threads", type=cli_int(1, 512), default=1, help="torch CPU threads")
         p.add_argument("--processes", type=cli_int(1, 512), default=1,
                        help="CEDGE planners on CPU: split each decision over this many 1-thread processes")
+        p.add_argument("--max-episode-steps", type=cli_int(1, 1_000_000), default=None, metavar="N",
+                       help="cut every episode at N steps (a quick look at a slow planner; default: the task's "
+                            "1,000). Results go to eval-maxNsteps/ and record N")
         p.add_argument("--out", default=None, help="results directory (default RUN/eval or next to the model)")
         args = p.parse_args(argv)
         handler = _evaluate

@@ -12,7 +12,10 @@ energy, then lowest return energy; --keep-domain / --keep-return), with energies
 dynamics model also of those kept by the dynamics energy E4 in stage 1 ("filt_E4"), and the RMSE
 against the SOURCE simulator ("src_rmse": samples nearer the target world than the source world
 have dyn_rmse < src_rmse). The last row is source data replayed in the target world when --source
-N is given (the target's dynamics gap).
+N is given (the target's dynamics gap). ``--starts target`` inpaints each segment's first state
+from the task's target data, as the planner (and CEDGE-Policy's data starts) sample, instead of
+generating it; "E3_policy" is the behaviour-policy energy (lower = actions more like the target
+data's policy).
 Settings: "TERMS@SCALE/CLIP[:KEY=VALUE,...]" with TERMS none/all/domain/return/policy, CLIP a number
 or none, and the keys form (score/mean/x0), norm (0/1: per-term gradient normalization), stop
 (unguided last steps), skip (unguided noisiest steps), temp (temperature), pull (the dynamics
@@ -82,6 +85,8 @@ def main() -> None:
                     help="reverse-sampling temperature of every setting without its own temp=")
     ap.add_argument("--keep-domain", type=float, default=0.1)
     ap.add_argument("--keep-return", type=float, default=0.5)
+    ap.add_argument("--starts", default="noise", choices=["noise", "target"],
+                    help="noise: unconditioned segments; target: first states inpainted from the target data")
     ap.add_argument("--source", type=int, default=0, metavar="N",
                     help="also score N transitions of the task's source data replayed in the target world")
     args = ap.parse_args()
@@ -92,17 +97,25 @@ def main() -> None:
     energies = EnergySet.load(args.energies, prior)
     norm, od = prior.normalizer, prior.obs_dim
     base = GuidanceConfig(dtype=args.dtype, policy_state_grad=args.policy_state_grad, temperature=args.temperature)
+    first = None
+    if args.starts == "target":
+        from odrl_envs import datasets
+
+        states = datasets.load(args.task, kind="target")["observations"]
+        rows = np.random.default_rng(args.seed).integers(0, len(states), args.segments)
+        first = norm.normalize(torch.as_tensor(states[rows], dtype=torch.float32))
     print(f"task={args.task} prior H={prior.horizon} segments={args.segments} dtype={args.dtype} "
-          f"temperature={args.temperature} policy_state_grad={args.policy_state_grad}")
+          f"temperature={args.temperature} policy_state_grad={args.policy_state_grad} starts={args.starts}")
     has_e4 = energies.dynamics is not None
     print(f"{'setting':44s} {'dyn_rmse':>9s} {'filtered':>9s} {'filt_E4':>8s} {'src_rmse':>9s} {'E1_domain':>10s} "
-          f"{'J_return':>9s} {'E4_dyn':>9s} {'mean|a|':>8s} {'seconds':>8s}")
+          f"{'J_return':>9s} {'E3_policy':>10s} {'E4_dyn':>9s} {'mean|a|':>8s} {'seconds':>8s}")
     source_world = source_task(robot_of(args.task))
     for text in args.settings:
         g = parse_setting(text, base)
         sampler = GuidedSampler.from_models(prior, energies, g)
         t = time.perf_counter()
-        x = sampler.sample(args.segments, generator=torch.Generator().manual_seed(args.seed)).trajectories
+        n = None if first is not None else args.segments
+        x = sampler.sample(n, first_obs=first, generator=torch.Generator().manual_seed(args.seed)).trajectories
         dt = time.perf_counter() - t
         e = sampler.evaluate_energies(x, 0)
         obs = norm.unnormalize(x[..., :od]).numpy()
@@ -117,7 +130,7 @@ def main() -> None:
             kept4 = two_stage_filter(e["dynamics"].numpy(), e["return"].numpy(), args.keep_domain, args.keep_return)
             f4 = dynamics_error(args.task, segments_to_transitions(obs[kept4], act[kept4]), seed=args.seed)["mean_rmse"]
         print(f"{text:44s} {err['mean_rmse']:9.3f} {err_f['mean_rmse']:9.3f} {f4:8.3f} {err_s['mean_rmse']:9.3f} "
-              f"{e['domain'].mean().item():10.3f} {-e['return'].mean().item():9.3f} {e4:9.1f} {np.abs(act).mean():8.3f} "
+              f"{e['domain'].mean().item():10.3f} {-e['return'].mean().item():9.3f} {e['policy'].mean().item():10.2f} {e4:9.1f} {np.abs(act).mean():8.3f} "
               f"{dt:8.1f}", flush=True)
     if args.source:
         from odrl_envs import datasets

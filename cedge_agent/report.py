@@ -44,6 +44,8 @@ def find_results(runs_dir: str) -> list[dict]:
         except (OSError, ValueError, KeyError, TypeError) as exc:
             print(f"report: skipping {results_path}: not a readable results file ({exc!r})", file=sys.stderr)
             continue
+        if (results.get("extra") or {}).get("max_episode_steps"):
+            continue  # episodes cut short (evaluate.py --max-episode-steps): never pooled with full ones
         found.append(
             {
                 "run_dir": run_dir,

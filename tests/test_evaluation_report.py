@@ -173,3 +173,22 @@ def test_report_plots_learning_curves_from_training_logs(tmp_path):
     md, _ = build_report(str(tmp_path), str(tmp_path / "out"))
     assert "learning_curves.png" in open(md).read()
     assert os.path.getsize(tmp_path / "out" / "learning_curves.png") > 1000
+
+
+def test_evaluate_cli_cuts_episodes_into_their_own_directory_and_the_report_skips_them(tmp_path, capsys):
+    import evaluate
+    from cedge_agent.iql import IQL, IQLConfig, export_sb3
+
+    learner = IQL(11, 3, IQLConfig(), obs_mean=np.zeros(11), obs_std=np.ones(11), action_low=-1.0, action_high=1.0)
+    run = tmp_path / "runs" / "Hopper-gravity-0.5" / "iql"
+    model = export_sb3(learner, run / "policy.zip")
+    assert evaluate.main(["--model", str(model), "--task", "Hopper-gravity-0.5", "--episodes", "3", "--seeds", "4",
+                          "--max-episode-steps", "7", "--n-envs", "3"]) == 0
+    assert "not comparable with full episodes" in capsys.readouterr().out
+    with open(run / "eval-max7steps" / "results.json") as f:
+        saved = json.load(f)
+    # every episode stops at 7 steps unless the hopper fell first, and the cut is recorded
+    assert len(saved["lengths"][0]) == 3 and max(saved["lengths"][0]) == 7 and saved["extra"]["max_episode_steps"] == 7
+    assert not (run / "eval").exists()  # a run's full evaluation is never overwritten by a cut one
+    with pytest.raises(FileNotFoundError, match="evaluate.py"):
+        build_report(str(tmp_path / "runs"))  # the only results are cut ones: nothing to report
