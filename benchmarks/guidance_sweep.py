@@ -15,11 +15,15 @@ have dyn_rmse < src_rmse). The last row is source data replayed in the target wo
 N is given (the target's dynamics gap). ``--starts target`` inpaints each segment's first state
 from the task's target data, as the planner (and CEDGE-Policy's data starts) sample, instead of
 generating it; "E3_policy" is the behaviour-policy energy (lower = actions more like the target
-data's policy).
+data's policy). With ``--candidates C`` (target starts) the segments come in groups of C from one
+first state and the planner's choice is scored as well: of each group the candidate with the
+lowest return energy (as the planner picks), its first action's behaviour-policy negative
+log-likelihood ("a0_nll"), its RMSE to the target data's own action in that state ("a0_err") and
+its predicted return ("J_chosen").
 Settings: "TERMS@SCALE/CLIP[:KEY=VALUE,...]" with TERMS none/all/domain/return/policy, CLIP a number
 or none, and the keys form (score/mean/x0), norm (0/1: per-term gradient normalization), stop
 (unguided last steps), skip (unguided noisiest steps), temp (temperature), pull (the dynamics
-pull alpha), roll (the final in-order rollout beta); e.g. "all@1/1" (the paper's form), "all@0.1/0.05:form=x0,norm=1,stop=2", "none@0/1:pull=0.15".
+pull alpha), roll (the final in-order rollout beta), ld / lr / lp (the weights l1 / l2 / l3); e.g. "all@1/1" (the paper's form), "all@0.1/0.05:form=x0,norm=1,stop=2", "none@0/1:pull=0.15".
 """
 
 from __future__ import annotations
@@ -44,7 +48,8 @@ DEFAULT_SETTINGS = ["none@0/1", "all@1/1", "all@0.1/1", "all@0.1/0.1",
                     "domain@0.03/0.05:form=x0,norm=1", "all@0.03/0.05:form=x0,norm=1,stop=2,skip=5"]
 _KEYS = {"form": ("form", str), "norm": ("normalize_terms", lambda v: v in ("1", "true")),
          "stop": ("stop_grad_steps", int), "skip": ("skip_noisiest", int), "temp": ("temperature", float),
-         "pull": ("dynamics_pull", float), "roll": ("dynamics_rollout", float)}
+         "pull": ("dynamics_pull", float), "roll": ("dynamics_rollout", float),
+         "ld": ("lambda_domain", float), "lr": ("lambda_return", float), "lp": ("lambda_policy", float)}
 
 
 def parse_setting(text: str, base: GuidanceConfig) -> GuidanceConfig:
@@ -69,6 +74,19 @@ def parse_setting(text: str, base: GuidanceConfig) -> GuidanceConfig:
                          f"all@0.1/0.05:form=x0,norm=1 ({exc})") from exc
 
 
+def planner_choice(x: torch.Tensor, e_ret: torch.Tensor, energies: EnergySet, data_a0: torch.Tensor, c: int) -> str:
+    """Columns of the planner's pick in each group of c candidates (lowest return energy)."""
+    groups = x.view(-1, c, *x.shape[1:])
+    best = e_ret.view(-1, c).argmin(dim=1)
+    chosen = groups[torch.arange(len(best)), best]
+    od = energies.obs_dim
+    s0, a0 = chosen[:, 0, :od], chosen[:, 0, od:].clamp(-1, 1)
+    with torch.no_grad():
+        nll = -energies.policy.policy.log_prob(s0, a0).float().mean().item()
+    err = (a0 - data_a0).pow(2).mean().sqrt().item()
+    return f" {nll:7.2f} {err:7.3f} {-e_ret.view(-1, c).min(dim=1).values.mean().item():9.3f}"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--prior", required=True, help="a saved prior directory (TrajectoryPrior.save)")
@@ -87,6 +105,8 @@ def main() -> None:
     ap.add_argument("--keep-return", type=float, default=0.5)
     ap.add_argument("--starts", default="noise", choices=["noise", "target"],
                     help="noise: unconditioned segments; target: first states inpainted from the target data")
+    ap.add_argument("--candidates", type=int, default=1, metavar="C",
+                    help="with --starts target: groups of C candidates per first state, scored as the planner picks")
     ap.add_argument("--source", type=int, default=0, metavar="N",
                     help="also score N transitions of the task's source data replayed in the target world")
     args = ap.parse_args()
@@ -101,14 +121,20 @@ def main() -> None:
     if args.starts == "target":
         from odrl_envs import datasets
 
-        states = datasets.load(args.task, kind="target")["observations"]
-        rows = np.random.default_rng(args.seed).integers(0, len(states), args.segments)
+        target = datasets.load(args.task, kind="target")
+        states = target["observations"]
+        rows = np.random.default_rng(args.seed).integers(0, len(states), args.segments // args.candidates)
+        data_a0 = torch.as_tensor(target["actions"][rows], dtype=torch.float32)
         first = norm.normalize(torch.as_tensor(states[rows], dtype=torch.float32))
+        first = first.repeat_interleave(args.candidates, dim=0)
+    elif args.candidates > 1:
+        raise SystemExit("--candidates C needs --starts target (the planner's candidates share a first state)")
     print(f"task={args.task} prior H={prior.horizon} segments={args.segments} dtype={args.dtype} "
           f"temperature={args.temperature} policy_state_grad={args.policy_state_grad} starts={args.starts}")
     has_e4 = energies.dynamics is not None
     print(f"{'setting':44s} {'dyn_rmse':>9s} {'filtered':>9s} {'filt_E4':>8s} {'src_rmse':>9s} {'E1_domain':>10s} "
-          f"{'J_return':>9s} {'E3_policy':>10s} {'E4_dyn':>9s} {'mean|a|':>8s} {'seconds':>8s}")
+          f"{'J_return':>9s} {'E3_policy':>10s} {'E4_dyn':>9s} {'mean|a|':>8s} {'seconds':>8s}"
+          + (f" {'a0_nll':>7s} {'a0_err':>7s} {'J_chosen':>9s}" if args.candidates > 1 else ""))
     source_world = source_task(robot_of(args.task))
     for text in args.settings:
         g = parse_setting(text, base)
@@ -131,7 +157,8 @@ def main() -> None:
             f4 = dynamics_error(args.task, segments_to_transitions(obs[kept4], act[kept4]), seed=args.seed)["mean_rmse"]
         print(f"{text:44s} {err['mean_rmse']:9.3f} {err_f['mean_rmse']:9.3f} {f4:8.3f} {err_s['mean_rmse']:9.3f} "
               f"{e['domain'].mean().item():10.3f} {-e['return'].mean().item():9.3f} {e['policy'].mean().item():10.2f} {e4:9.1f} {np.abs(act).mean():8.3f} "
-              f"{dt:8.1f}", flush=True)
+              f"{dt:8.1f}" + (planner_choice(x, e["return"], energies, data_a0, args.candidates) if args.candidates > 1 else ""),
+              flush=True)
     if args.source:
         from odrl_envs import datasets
 
