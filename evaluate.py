@@ -86,7 +86,7 @@ def _evaluate(args) -> int:
 
 def _cut_mark(args) -> str:
     """Results of episodes cut short go to a directory of their own, never over a run's full evaluation."""
-    return f"-max{args.max_episode_steps}steps" if args.max_episode_steps else ""
+    return f"_max{args.max_episode_steps}steps" if args.max_episode_steps else ""
 
 
 def _report(args) -> int:
@@ -126,7 +126,7 @@ def main(argv=None) -> int:
                        help="CEDGE planners on CPU: split each decision over this many 1-thread processes")
         p.add_argument("--max-episode-steps", type=cli_int(1, 1_000_000), default=None, metavar="N",
                        help="cut every episode at N steps (a quick look at a slow planner; default: the task's "
-                            "1,000). Results go to eval-maxNsteps/ and record N")
+                            "1,000). Results go to eval_maxNsteps/ (which the report leaves out) and record N")
         p.add_argument("--out", default=None, help="results directory (default RUN/eval or next to the model)")
         args = p.parse_args(argv)
         handler = _evaluate

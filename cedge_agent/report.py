@@ -28,6 +28,7 @@ def find_results(runs_dir: str) -> list[dict]:
     for root, _dirs, files in os.walk(runs_dir):
         name = os.path.basename(root)
         # eval/: the run's own task; eval-TASK/: a cross-task evaluation, filed under its own task
+        # (evaluate.py --max-episode-steps writes eval_maxNsteps/: episodes cut short, never reported)
         if "results.json" not in files or not (name == "eval" or name.startswith("eval-")):
             continue
         run_dir = os.path.dirname(root)
@@ -44,8 +45,6 @@ def find_results(runs_dir: str) -> list[dict]:
         except (OSError, ValueError, KeyError, TypeError) as exc:
             print(f"report: skipping {results_path}: not a readable results file ({exc!r})", file=sys.stderr)
             continue
-        if (results.get("extra") or {}).get("max_episode_steps"):
-            continue  # episodes cut short (evaluate.py --max-episode-steps): never pooled with full ones
         found.append(
             {
                 "run_dir": run_dir,

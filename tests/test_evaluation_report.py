@@ -185,7 +185,7 @@ def test_evaluate_cli_cuts_episodes_into_their_own_directory_and_the_report_skip
     assert evaluate.main(["--model", str(model), "--task", "Hopper-gravity-0.5", "--episodes", "3", "--seeds", "4",
                           "--max-episode-steps", "7", "--n-envs", "3"]) == 0
     assert "not comparable with full episodes" in capsys.readouterr().out
-    with open(run / "eval-max7steps" / "results.json") as f:
+    with open(run / "eval_max7steps" / "results.json") as f:
         saved = json.load(f)
     # every episode stops at 7 steps unless the hopper fell first, and the cut is recorded
     assert len(saved["lengths"][0]) == 3 and max(saved["lengths"][0]) == 7 and saved["extra"]["max_episode_steps"] == 7
