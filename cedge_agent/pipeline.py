@@ -158,6 +158,13 @@ CPU_SYNTHETIC_BATCH = {"HalfCheetah": 16, "Hopper": 16}
 #: stops 39-40. CEDGE-Policy keeps the source prior (42.7 / 32.7 over source + target against 42.2 /
 #: 33.7); Hopper, Walker2d and Ant were not measured and keep the paper's.
 CPU_PLANNER_PRIOR_DATA = {"HalfCheetah": "source+target"}
+#: robots whose cpu-preset CEDGE-Planner guides by the paper's three energies alone, without the target
+#: dynamics model and its pull (which CEDGE-Policy's generator keeps): on Hopper-gravity-0.5, from the
+#: target data's states, the pull makes the planner's chosen first actions less like the behaviour
+#: policy's (negative log-likelihood 2.26 -> 3.42, benchmarks/guidance_sweep.py --candidates 64), and
+#: without it the planner scored 12.2 against 11.0 (episodes 174-194 steps against 164-182), with half
+#: the energies' training time; both stay below the unguided planner's 24.0 (docs/RESULTS.md, stop 41).
+CPU_PLANNER_WITHOUT_DYNAMICS = frozenset({"Hopper"})
 
 
 def preset_config(preset: str, task: str, seed: int = 0, device: str = "cpu") -> PipelineConfig:
@@ -479,6 +486,8 @@ def resolve_config(spec: RunSpec, overrides: list[str] | None = None, config_fil
                                 use_policy=ablation.use_policy)
     config = dataclasses.replace(config, cedge=dataclasses.replace(config.cedge, guidance=g))
     if spec.guidance == "none" and spec.method != "diffuser":  # unguided: no dynamics model, pull or E4 filter
+        config = _without_dynamics(config)
+    if spec.preset == "cpu" and spec.method == "cedge-planner" and config.cedge.robot in CPU_PLANNER_WITHOUT_DYNAMICS:
         config = _without_dynamics(config)
     if config_file:
         config = apply_config_dict(config, load_config_file(config_file), f"--config {config_file}")

@@ -444,6 +444,36 @@ def test_the_cpu_preset_plans_over_a_source_target_prior_on_halfcheetah_only_and
     assert "prior_data" not in resolve_config(spec, ["prior_data=source"]).to_dict()
 
 
+def test_the_cpu_preset_plans_hopper_without_the_dynamics_model_and_keeps_it_for_policies_and_other_robots():
+    from cedge_agent.pipeline import RunSpec, resolve_config, run_label
+
+    def resolved(task, method, preset="cpu", overrides=()):
+        spec = RunSpec(task=task, method=method, preset=preset)
+        return spec, resolve_config(spec, list(overrides))
+
+    spec, cfg = resolved("Hopper-gravity-0.5", "cedge-planner")
+    g = cfg.cedge.guidance
+    # the paper's three energies, guiding as the cpu preset's do, and nothing of the dynamics model
+    assert not cfg.cedge.energy.dynamics and g.dynamics_pull == 0.0 and g.dynamics_rollout == 0.0
+    assert (g.use_domain, g.use_return, g.use_policy, g.guidance_scale, g.guidance_clip) == (True, True, True, 0.1, 0.1)
+    assert run_label(spec, cfg) == "cedge-planner"
+    assert spec.default_run_dir("runs", run_label(spec, cfg)).endswith("Hopper-gravity-0.5/cedge-planner-cpu-seed0")
+    # its energies are the unguided ablation's: one cached set serves both
+    _, unguided = resolved("Hopper-gravity-0.5", "cedge-planner", overrides=())
+    assert unguided.cedge.energy == resolve_config(RunSpec(task="Hopper-gravity-0.5", method="cedge-planner",
+                                                           guidance="none", preset="cpu")).cedge.energy
+    # CEDGE-Policy's generator on Hopper, and the planners of the other robots, keep the model and its pull
+    _, policy = resolved("Hopper-gravity-0.5", "cedge-policy")
+    assert policy.cedge.energy.dynamics and policy.cedge.guidance.dynamics_pull == 0.6
+    for task in ("HalfCheetah-gravity-0.5", "Walker2d-gravity-0.5", "Ant-gravity-0.5"):
+        _, other = resolved(task, "cedge-planner")
+        assert other.cedge.energy.dynamics and other.cedge.guidance.dynamics_pull == 0.6
+    # the user's override still turns the pull back on
+    spec, back = resolved("Hopper-gravity-0.5", "cedge-planner",
+                          overrides=["cedge.energy.dynamics=true", "cedge.guidance.dynamics_pull=0.6"])
+    assert back.cedge.guidance.dynamics_pull == 0.6 and run_label(spec, back) == "cedge-planner+dyn"
+
+
 def test_dynamics_pull_marks_the_label_and_run_dir_and_the_none_ablation_turns_it_off():
     from cedge_agent.pipeline import RunSpec, resolve_config, run_label
 
