@@ -20,6 +20,7 @@ PLANNERS = {
         ("CEDGE-Planner, no dynamics model", os.path.join(STOP41, "Hopper-gravity-0.5", "cedge-planner-cpu-seed0")),
     ],
     "Hopper-friction-2.0": [
+        ("unguided planner", os.path.join(STOP41, "Hopper-friction-2.0", "cedge-planner-none-cpu-seed0")),
         ("CEDGE-Planner, no dynamics model", os.path.join(STOP41, "Hopper-friction-2.0", "cedge-planner-cpu-seed0")),
     ],
 }
