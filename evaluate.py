@@ -50,13 +50,13 @@ def _evaluate(args) -> int:
                              "there anyway (its results then go to eval-TASK/, never over the run's own)")
         label = record.get("label")
         # the run's own results stay its own: another task's go to a directory of their own
-        out_dir = args.out or os.path.join(args.run, ("eval" if task == own_task else f"eval-{task}") + _cut_mark(args))
+        out_dir = args.out or os.path.join(args.run, _results_dir_name(args, None if task == own_task else task))
         run_dir = args.run
     else:
         if not args.model or not args.task:
             raise ValueError("pass --run DIR, or --model PATH together with --task ID")
         model_path, task, label = args.model, resolve_task_id(args.task), os.path.basename(os.path.normpath(args.model))
-        out_dir = args.out or os.path.join(os.path.dirname(os.path.abspath(args.model)), "eval" + _cut_mark(args))
+        out_dir = args.out or os.path.join(os.path.dirname(os.path.abspath(args.model)), _results_dir_name(args, None))
     if os.path.exists(out_dir) and not os.path.isdir(out_dir):
         raise ValueError(f"--out {out_dir} is a file; results go to a directory (results.json, results.csv)")
     agent = load_agent(model_path, device=device, processes=args.processes)
@@ -84,9 +84,11 @@ def _evaluate(args) -> int:
     return 0
 
 
-def _cut_mark(args) -> str:
-    """Results of episodes cut short go to a directory of their own, never over a run's full evaluation."""
-    return f"_max{args.max_episode_steps}steps" if args.max_episode_steps else ""
+def _results_dir_name(args, other_task: str | None) -> str:
+    """eval (the run's own task) or eval-TASK (another task), the names the report reads; episodes cut
+    short go to eval_maxNsteps[-TASK], which it does not, and never over a run's full evaluation."""
+    base = f"eval_max{args.max_episode_steps}steps" if args.max_episode_steps else "eval"
+    return base if other_task is None else f"{base}-{other_task}"
 
 
 def _report(args) -> int:
