@@ -485,9 +485,10 @@ def resolve_config(spec: RunSpec, overrides: list[str] | None = None, config_fil
         g = dataclasses.replace(g, use_domain=ablation.use_domain, use_return=ablation.use_return,
                                 use_policy=ablation.use_policy)
     config = dataclasses.replace(config, cedge=dataclasses.replace(config.cedge, guidance=g))
-    if spec.guidance == "none" and spec.method != "diffuser":  # unguided: no dynamics model, pull or E4 filter
-        config = _without_dynamics(config)
-    if spec.preset == "cpu" and spec.method == "cedge-planner" and config.cedge.robot in CPU_PLANNER_WITHOUT_DYNAMICS:
+    unguided = spec.guidance == "none" and spec.method != "diffuser"
+    cpu_planner_alone = (spec.preset == "cpu" and spec.method == "cedge-planner"
+                         and config.cedge.robot in CPU_PLANNER_WITHOUT_DYNAMICS)
+    if unguided or cpu_planner_alone:  # no dynamics model, pull or E4 filter
         config = _without_dynamics(config)
     if config_file:
         config = apply_config_dict(config, load_config_file(config_file), f"--config {config_file}")

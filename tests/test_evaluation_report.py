@@ -1,3 +1,4 @@
+import argparse
 import json
 import os
 
@@ -192,3 +193,10 @@ def test_evaluate_cli_cuts_episodes_into_their_own_directory_and_the_report_skip
     assert not (run / "eval").exists()  # a run's full evaluation is never overwritten by a cut one
     with pytest.raises(FileNotFoundError, match="evaluate.py"):
         build_report(str(tmp_path / "runs"))  # the only results are cut ones: nothing to report
+    # a cut cross-task evaluation is named so that the report's eval/ and eval-TASK/ rule skips it too
+    cut = evaluate._results_dir_name(argparse.Namespace(max_episode_steps=7), "Hopper-friction-2.0")
+    full = evaluate._results_dir_name(argparse.Namespace(max_episode_steps=None), "Hopper-friction-2.0")
+    assert (cut, full) == ("eval_max7steps-Hopper-friction-2.0", "eval-Hopper-friction-2.0")
+    os.rename(run / "eval_max7steps", run / cut)
+    with pytest.raises(FileNotFoundError, match="evaluate.py"):
+        build_report(str(tmp_path / "runs"))

@@ -459,9 +459,8 @@ def test_the_cpu_preset_plans_hopper_without_the_dynamics_model_and_keeps_it_for
     assert run_label(spec, cfg) == "cedge-planner"
     assert spec.default_run_dir("runs", run_label(spec, cfg)).endswith("Hopper-gravity-0.5/cedge-planner-cpu-seed0")
     # its energies are the unguided ablation's: one cached set serves both
-    _, unguided = resolved("Hopper-gravity-0.5", "cedge-planner", overrides=())
-    assert unguided.cedge.energy == resolve_config(RunSpec(task="Hopper-gravity-0.5", method="cedge-planner",
-                                                           guidance="none", preset="cpu")).cedge.energy
+    assert cfg.cedge.energy == resolve_config(RunSpec(task="Hopper-gravity-0.5", method="cedge-planner",
+                                                      guidance="none", preset="cpu")).cedge.energy
     # CEDGE-Policy's generator on Hopper, and the planners of the other robots, keep the model and its pull
     _, policy = resolved("Hopper-gravity-0.5", "cedge-policy")
     assert policy.cedge.energy.dynamics and policy.cedge.guidance.dynamics_pull == 0.6
