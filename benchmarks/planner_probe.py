@@ -7,8 +7,8 @@
 Each saved planner is evaluated under each setting: "prior" is the prior alone (one candidate,
 no ranking), any other setting is a guidance setting in benchmarks/guidance_sweep.py's syntax
 (TERMS@SCALE/CLIP[:KEY=VALUE,...]) whose candidates are ranked by the return energy E2, as the
-planner does ("none@0/1": unguided, ranked). Full deterministic episodes, seeds
-0..episodes-1; prints the normalized score of every episode and the mean. Sampling settings are
+planner does ("none@0/1": unguided, ranked). Deterministic episodes, seeds 0..episodes-1, full
+or cut at --max-episode-steps; prints the normalized score and length of every episode and the mean. Sampling settings are
 the same for every planner (--candidates, --replan-every, --dtype), so differences come from the
 saved networks and the settings.
 """
@@ -30,9 +30,13 @@ from odrl_envs.evaluation import rollout_returns
 from odrl_envs.scores import normalized_score
 
 
-def episode_score(planner: CEDGEPlanner, task: str, seed: int) -> float:
+def episode_score(planner: CEDGEPlanner, task: str, seed: int, max_steps: int | None = None) -> tuple[float, int]:
+    """One episode's normalized score and length (episodes cut at max_steps where given)."""
     planner.set_seed(seed)
-    return float(normalized_score(task, rollout_returns(planner, task, episodes=1, seed=seed)[0]))
+    lengths: list[int] = []
+    make = (lambda: gymnasium.make(task, max_episode_steps=max_steps)) if max_steps else task
+    ret = rollout_returns(planner, make, episodes=1, seed=seed, lengths=lengths)[0]
+    return float(normalized_score(task, ret)), lengths[0]
 
 
 def main() -> None:
@@ -46,7 +50,11 @@ def main() -> None:
     parser.add_argument("--settings", nargs="+", default=["prior", "none@0/1"],
                         help='"prior" or guidance settings TERMS@SCALE/CLIP[:KEY=VALUE,...]')
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--max-episode-steps", type=int, default=None,
+                        help="cut every episode at N steps (a quick look; such scores count only N steps' reward)")
     args = parser.parse_args()
+    if args.max_episode_steps is not None and args.max_episode_steps < 1:
+        parser.error(f"--max-episode-steps must be >= 1, got {args.max_episode_steps}")
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)  # saved weights hold denormal floats: measured as train.py and evaluate.py run
     env = gymnasium.make(args.task)
@@ -61,10 +69,12 @@ def main() -> None:
             planner = CEDGEPlanner(base.prior, base.energies if ranked else None, guidance, base.action_space,
                                    seed=0, replan_every=args.replan_every)
             started = time.perf_counter()
-            scores = [episode_score(planner, args.task, seed) for seed in range(args.episodes)]
+            episodes = [episode_score(planner, args.task, seed, args.max_episode_steps) for seed in range(args.episodes)]
+            scores = [score for score, _ in episodes]
+            cut = f", cut at {args.max_episode_steps} steps" if args.max_episode_steps else ""
             print(
-                f"{path}: {text}: scores {[round(s, 1) for s in scores]}, mean {np.mean(scores):.1f} "
-                f"({time.perf_counter() - started:.0f} s)",
+                f"{path}: {text}: scores (steps) {', '.join(f'{s:.1f} ({n})' for s, n in episodes)}, "
+                f"mean {np.mean(scores):.1f}{cut} ({time.perf_counter() - started:.0f} s)",
                 flush=True,
             )
 

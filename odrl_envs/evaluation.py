@@ -75,12 +75,14 @@ class EvaluationResult:
         return json_path, csv_path
 
 
-def rollout_returns(agent, env, episodes: int, seed: int = 0, *, deterministic: bool = True) -> np.ndarray:
+def rollout_returns(agent, env, episodes: int, seed: int = 0, *, deterministic: bool = True,
+                    lengths: list[int] | None = None) -> np.ndarray:
     """Undiscounted returns of `episodes` episodes of `agent.predict` in one env.
 
     `env`: an env id, or a factory returning a gymnasium env. Episodes are seeded seed, seed+1, ...
     `deterministic=False` scores the agent's own sampled actions, which is how its datasets are
-    collected. (A light single-env loop for evaluations inside training; `evaluate` is the full one.)
+    collected. `lengths`, when given, gets each episode's step count appended (where it fell).
+    (A light single-env loop for evaluations inside training; `evaluate` is the full one.)
     """
     import torch
 
@@ -93,13 +95,15 @@ def rollout_returns(agent, env, episodes: int, seed: int = 0, *, deterministic: 
             with torch.random.fork_rng(devices=[]):
                 torch.random.default_generator.manual_seed(seed + i)
                 obs, _ = made.reset(seed=seed + i)
-                total, done = 0.0, False
+                total, steps, done = 0.0, 0, False
                 while not done:
                     action, _ = agent.predict(obs, deterministic=deterministic)
                     obs, reward, terminated, truncated, _ = made.step(action)
-                    total += float(reward)
+                    total, steps = total + float(reward), steps + 1
                     done = terminated or truncated
             returns.append(total)
+            if lengths is not None:
+                lengths.append(steps)
     finally:
         made.close()
     return np.asarray(returns)

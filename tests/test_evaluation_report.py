@@ -8,7 +8,7 @@ import pytest
 
 import odrl_envs  # noqa: F401
 from cedge_agent.report import aggregate, build_report, find_results, markdown_table
-from odrl_envs.evaluation import EvaluationResult, env_seed_base, evaluate
+from odrl_envs.evaluation import EvaluationResult, env_seed_base, evaluate, rollout_returns
 from odrl_envs.scores import normalized_score
 
 
@@ -44,6 +44,17 @@ def test_evaluate_matches_a_manual_rollout_and_scores_it():
     assert result.returns[0][0] == pytest.approx(expected, abs=1e-6)
     assert result.lengths == [[1000]]
     assert result.normalized_scores[0][0] == pytest.approx(normalized_score("HalfCheetah-source", expected))
+
+
+def test_rollout_returns_reports_where_each_episode_ended():
+    # a hopper pushed by a constant action falls within a few dozen steps; the cut bounds the rest
+    lengths, cut_lengths = [], []
+    full = rollout_returns(ConstantAgent(np.ones(3, np.float32)), "Hopper-source", 2, seed=5, lengths=lengths)
+    cut = rollout_returns(ConstantAgent(np.ones(3, np.float32)), lambda: gymnasium.make("Hopper-source", max_episode_steps=4),
+                          2, seed=5, lengths=cut_lengths)
+    assert full[0] == pytest.approx(_manual_return("Hopper-source", np.ones(3, np.float32), seed=5))
+    assert 4 < lengths[0] < 1000 and len(lengths) == 2
+    assert cut_lengths == [4, 4] and np.all(cut < full)
 
 
 def test_evaluation_seeds_give_independent_episodes():
