@@ -156,7 +156,8 @@ CPU_SYNTHETIC_BATCH = {"HalfCheetah": 16, "Hopper": 16}
 #: over a source + target prior scored 26.1 and 49.6 against 9.3 and 48.8 over the source prior, above
 #: Diffuser (24.1, 47.7) and the unguided planner over the same prior (9.4, 48.9); docs/RESULTS.md,
 #: stops 39-40. CEDGE-Policy keeps the source prior (42.7 / 32.7 over source + target against 42.2 /
-#: 33.7); Hopper, Walker2d and Ant were not measured and keep the paper's.
+#: 33.7). Hopper keeps the source prior: on Hopper-gravity-0.5 the planner over source + target scored
+#: 10.6 against 12.2 (stop 42). Walker2d and Ant were not measured and keep the paper's.
 CPU_PLANNER_PRIOR_DATA = {"HalfCheetah": "source+target"}
 #: robots whose cpu-preset CEDGE-Planner guides by the paper's three energies alone, without the target
 #: dynamics model and its pull (which CEDGE-Policy's generator keeps): on Hopper-gravity-0.5, from the
