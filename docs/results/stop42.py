@@ -39,6 +39,9 @@ if __name__ == "__main__":
     print("Hopper-gravity-0.5, episodes cut at 200 steps")
     for label, run in PLANNERS:
         print_planner(label, os.path.join(STOP42, run))
+    print("Hopper-source (the source world), episodes cut at 250 steps")
+    print_planner("CEDGE-Planner (cpu preset), source prior", os.path.join(STOP42, "cedge-planner-cpu-seed0"),
+                  "eval_max250steps-Hopper-source")
     for name in PROBES:
         path = os.path.join(HERE, name)
         if os.path.isfile(path):
