@@ -8,9 +8,9 @@ Each saved planner is evaluated under each setting: "prior" is the prior alone (
 no ranking), any other setting is a guidance setting in benchmarks/guidance_sweep.py's syntax
 (TERMS@SCALE/CLIP[:KEY=VALUE,...]) whose candidates are ranked by the return energy E2, as the
 planner does ("none@0/1": unguided, ranked). Deterministic episodes, seeds 0..episodes-1, full
-or cut at --max-episode-steps; prints the normalized score and length of every episode and the mean. Sampling settings are
-the same for every planner (--candidates, --replan-every, --dtype), so differences come from the
-saved networks and the settings.
+or cut at --max-episode-steps; prints the normalized score and length of every episode and the
+mean. Sampling settings are the same for every planner (--candidates, --replan-every, --dtype), so
+differences come from the saved networks and the settings.
 """
 
 from __future__ import annotations
