@@ -27,9 +27,10 @@ PLANNERS = {
 SWEEPS = ("guidance_sweep_Hopper-gravity-0.5_target_starts.txt", "guidance_sweep_Hopper-gravity-0.5_planner_choice.txt")
 
 
-def print_planner(label: str, run_dir: str) -> None:
-    """Mean, each episode's score and length, and the prior's and energies' content hashes."""
-    path = os.path.join(run_dir, "eval", "results.json")
+def print_planner(label: str, run_dir: str, results: str = "eval") -> None:
+    """Mean, each episode's score and length, and the prior's and energies' content hashes
+    (of RUN/results: eval, or a cut evaluation's eval_maxNsteps[-TASK], whose cut is printed)."""
+    path = os.path.join(run_dir, results, "results.json")
     if not os.path.isfile(path):
         return
     result = json.load(open(path))
@@ -38,7 +39,9 @@ def print_planner(label: str, run_dir: str) -> None:
     stages = json.load(open(os.path.join(run_dir, "run.json")))["stages"]
     hashes = "prior {} energies {}".format(stages["prior"]["outputs"]["content_hash"],
                                            stages["energies"]["outputs"]["content_hash"])
-    print(f"  {label:34s} {sum(scores) / len(scores):6.2f}: "
+    if results != "eval":
+        hashes = f"cut {result['extra']['max_episode_steps']}; {hashes}"
+    print(f"  {label:40s} {sum(scores) / len(scores):6.2f}: "
           + ", ".join(f"{s:.1f} ({n})" for s, n in zip(scores, lengths)) + f"  [{hashes}]")
 
 

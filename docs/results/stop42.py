@@ -6,10 +6,10 @@ content hashes (equal hashes, equal networks), beside the probes of the prior al
     python3 docs/results/stop42.py
 """
 
-import json
 import os
 
 from heldout_stop34 import HERE
+from stop41 import print_planner
 
 STOP42 = os.path.join(HERE, "runs_avx2zen3_stop42", "Hopper-gravity-0.5")
 PLANNERS = [
@@ -19,26 +19,10 @@ PLANNERS = [
 PROBES = ("planner_probe_Hopper-gravity-0.5_prior_stop42.txt", "planner_probe_Hopper-source_prior_stop42.txt")
 
 
-def print_planner(label: str, run_dir: str, results: str = "eval_max200steps") -> None:
-    """Mean, each episode's score and length, and the prior's and energies' content hashes."""
-    path = os.path.join(run_dir, results, "results.json")
-    if not os.path.isfile(path):
-        return
-    result = json.load(open(path))
-    scores = [float(x) for per_seed in result["normalized_scores"] for x in per_seed]
-    lengths = [int(n) for per_seed in result["lengths"] for n in per_seed]
-    stages = json.load(open(os.path.join(run_dir, "run.json")))["stages"]
-    hashes = "prior {} energies {}".format(stages["prior"]["outputs"]["content_hash"],
-                                           stages["energies"]["outputs"]["content_hash"])
-    cut = result.get("extra", {}).get("max_episode_steps")
-    print(f"  {label:40s} {sum(scores) / len(scores):6.2f}: "
-          + ", ".join(f"{s:.1f} ({n})" for s, n in zip(scores, lengths)) + f"  [cut {cut}; {hashes}]")
-
-
 if __name__ == "__main__":
     print("Hopper-gravity-0.5, episodes cut at 200 steps")
     for label, run in PLANNERS:
-        print_planner(label, os.path.join(STOP42, run))
+        print_planner(label, os.path.join(STOP42, run), "eval_max200steps")
     print("Hopper-source (the source world), episodes cut at 250 steps")
     print_planner("CEDGE-Planner (cpu preset), source prior", os.path.join(STOP42, "cedge-planner-cpu-seed0"),
                   "eval_max250steps-Hopper-source")
