@@ -155,18 +155,22 @@ class CEDGEPlanner:
             # compiles a graph is not measured: inductor's compile workers are this run's own load
             with self.threads.burst(measure=not new_graph):
                 out = self.sampler.sample(first_obs=first, generator=gen)
-        real = out.trajectories[: b * c]  # env-major rows: the padding comes last
-        traj = real.view(b, c, self.prior.horizon, -1)
+        traj = out.trajectories[: b * c].view(b, c, self.prior.horizon, -1)  # env-major rows: the padding comes last
         if self.energies is not None:
-            # the return energy alone ranks: the others run over every transition of every candidate
-            # (the domain classifiers, the policy, a dynamics model's 512-wide MLP) for nothing
-            e_ret = self.sampler.evaluate_energies(real, 0, names=("return",))["return"].view(b, c)
-            best = e_ret.argmin(dim=1)
+            best = self.candidate_scores(obs, traj).argmin(dim=1)
         else:
             best = torch.zeros(b, dtype=torch.long, device=self.device)
         chosen = traj[torch.arange(b, device=self.device), best]
         act = chosen[:, 0, self.prior.obs_dim :]
         return torch.maximum(torch.minimum(act, self._high), self._low), chosen
+
+    def candidate_scores(self, obs: torch.Tensor, traj: torch.Tensor) -> torch.Tensor:
+        """Env-scale observations (B, obs_dim) and their normalized candidates (B, C, H, obs+act) ->
+        (B, C) scores; each env executes its lowest. The paper's rule: the return energy E2."""
+        b, c = traj.shape[:2]
+        # the return energy alone ranks: the others run over every transition of every candidate
+        # (the domain classifiers, the policy, a dynamics model's 512-wide MLP) for nothing
+        return self.sampler.evaluate_energies(traj.reshape(b * c, *traj.shape[2:]), 0, names=("return",))["return"].view(b, c)
 
     def predict(self, observation: np.ndarray | dict, state: Any = None, episode_start: np.ndarray | None = None,
                 deterministic: bool = False) -> tuple[np.ndarray, Any]:

@@ -48,6 +48,30 @@ def test_chosen_candidate_is_the_lowest_return_energy(planner):
     torch.testing.assert_close(act, best[:, 0, 17:].clamp(-1, 1))
 
 
+def test_candidate_scores_decide_which_candidate_each_env_executes(planner):
+    p, _, src = planner
+    obs = torch.as_tensor(src["observations"][:2])
+    c = p.guidance.n_candidates
+    seen = {}
+
+    class LargestFirstAction(CEDGEPlanner):
+        def candidate_scores(self, o, traj):  # the opposite of any return ranking: the largest a_0[0] wins
+            seen["obs"], seen["shape"] = o, tuple(traj.shape)
+            return -traj[:, :, 0, self.prior.obs_dim]
+
+    other = LargestFirstAction(p.prior, p.energies, p.guidance, p.action_space)
+    act, chosen = other.plan(obs, torch.Generator().manual_seed(0))
+    first = p.prior.normalizer.normalize(obs).repeat_interleave(c, 0)
+    traj = p.sampler.sample(first_obs=first, generator=torch.Generator().manual_seed(0)).trajectories.view(2, c, 4, 23)
+    best = traj[torch.arange(2), traj[:, :, 0, 17].argmax(1)]
+    torch.testing.assert_close(chosen, best)
+    torch.testing.assert_close(act, best[:, 0, 17:].clamp(-1, 1))
+    assert seen["shape"] == (2, c, 4, 23) and torch.equal(seen["obs"], obs)
+    # the default scores are the return energy of every candidate
+    e = p.sampler.evaluate_energies(traj.reshape(2 * c, 4, 23), 0, names=("return",))["return"].view(2, c)
+    torch.testing.assert_close(p.candidate_scores(obs, traj), e)
+
+
 def test_evaluate_energies_by_name_equals_the_full_evaluation_and_refuses_unknown_names(planner):
     p, _, src = planner
     x = p.sampler.sample(first_obs=p.prior.normalizer.normalize(torch.as_tensor(src["observations"][:3])),
