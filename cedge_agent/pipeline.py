@@ -49,6 +49,7 @@ METHODS = ("cedge-planner", "cedge-policy", "diffuser", "iql", "td3bc", "dara", 
 GUIDANCE_CHOICES = ("all", "none", "domain", "return", "policy")
 DATA_CHOICES = ("source", "target", "source+target")
 PRIOR_DATA_CHOICES = ("source", "source+target")  # PipelineConfig.prior_data
+PLANNER_RANKS = ("return", "critic")  # PipelineConfig.planner_rank
 PRESETS = ("paper", "cpu", "quickstart", "smoke")
 
 
@@ -120,10 +121,15 @@ class PipelineConfig:
     # always trains on both: on HalfCheetah-friction-0.1 Diffuser planned at 24.1 on such a prior where
     # every planner on the source prior stayed near 9.4; docs/RESULTS.md, stop 39).
     prior_data: str = "source"
+    # How a planner chooses among its candidates: "return" (the paper's: the lowest return energy)
+    # or "critic" (the highest min(Q1, Q2)(s, a_0) of IQL trained on the target data with the `iql`
+    # section, in the run's critic/: on Hopper-gravity-0.5 the return-ranked planners fall within
+    # about 200 steps, where ranking by that critic kept the hopper up longer; docs/RESULTS.md, stop 43).
+    planner_rank: str = "return"
 
     def __post_init__(self) -> None:
         check_fields(self, {"iql_reward_normalization": boolean, "planner_replan_every": integer(1, 1024),
-                            "prior_data": one_of(*PRIOR_DATA_CHOICES)})
+                            "prior_data": one_of(*PRIOR_DATA_CHOICES), "planner_rank": one_of(*PLANNER_RANKS)})
         if self.planner_replan_every > self.cedge.prior.horizon:
             raise ValueError(f"PipelineConfig: planner_replan_every {self.planner_replan_every} exceeds the plan's "
                              f"horizon cedge.prior.horizon={self.cedge.prior.horizon}; a plan holds that many actions")
@@ -133,6 +139,8 @@ class PipelineConfig:
         d["cedge"] = self.cedge.to_dict()  # its later fields at their defaults left out: records keep their hashes
         if d["prior_data"] == "source":  # likewise
             del d["prior_data"]
+        if d["planner_rank"] == "return":  # likewise
+            del d["planner_rank"]
         return d
 
 
@@ -455,7 +463,8 @@ def run_label(spec: RunSpec, config: PipelineConfig) -> str:
     if policy and share not in (0, config.iql.batch_size):
         downstream += f"+syn{share}"
     prior = "+st-prior" if spec.method != "diffuser" and prior_trains_on_target(spec, config) else ""  # Diffuser's always does
-    return spec.label + ("+dyn" if uses_dynamics_model(spec, config) else "") + prior + starts + downstream
+    critic = "+critic" if spec.method in ("cedge-planner", "diffuser") and config.planner_rank == "critic" else ""
+    return spec.label + ("+dyn" if uses_dynamics_model(spec, config) else "") + prior + critic + starts + downstream
 
 
 def prior_trains_on_target(spec: RunSpec, config: PipelineConfig) -> bool:
@@ -707,11 +716,33 @@ class Pipeline:
         from odrl_envs import make
 
         env = make(self.spec.task)
+        critic = self._target_critic() if self.config.planner_rank == "critic" else None
         planner = CEDGEPlanner(self.prior(), self.energies(), self.config.cedge.guidance, env.action_space,
-                               seed=self.spec.seed, replan_every=self.config.planner_replan_every)
+                               seed=self.spec.seed, replan_every=self.config.planner_replan_every, critic=critic)
         env.close()
         planner.save(self.path("planner"))
         return {"agent": self.path("planner"), "kind": "planner"}, False
+
+    def _target_critic(self):
+        """IQL trained on the target data alone (as `--method iql --data target` trains it, in this
+        run's critic/; resumable), whose critic ranks a planner's candidates."""
+        from cedge_agent.iql import IQL, train_iql
+
+        _, target = self.datasets()
+        low, high = self._action_bounds()
+        train_iql([target], self.path("critic"), self._iql_config(), action_low=low, action_high=high, task=self.spec.task,
+                  device=self.device, progress=self.progress, dataset_names=["target"], export=False)
+        return IQL.load(self.path("critic", "iql_final.pt"), self.device)
+
+    def _iql_config(self):
+        """The `iql` section, its rewards scaled by the real data's episode returns where asked for."""
+        from cedge_agent.offline_rl import episode_return_scale
+
+        if not self.config.iql_reward_normalization:
+            return self.config.iql
+        source, target = self.datasets()
+        # from whole episodes of real data, never from synthetic segments
+        return dataclasses.replace(self.config.iql, reward_scale=episode_return_scale(_merge(source, target)))
 
     def stage_reward(self) -> tuple[dict, bool]:
         from cedge_agent.rewards import train_reward_model
@@ -746,7 +777,6 @@ class Pipeline:
 
     def stage_iql(self) -> tuple[dict, bool]:
         from cedge_agent.iql import train_iql
-        from cedge_agent.offline_rl import episode_return_scale
         from odrl_envs import datasets
 
         source, target = self.datasets()
@@ -767,11 +797,7 @@ class Pipeline:
             batch_sizes = [self.config.iql.batch_size] * len(train_sets)
         low, high = self._action_bounds()
         eval_env = self.spec.task if self.config.iql.eval_every > 0 else None  # periodic evaluation, if asked for
-        iql_config = self.config.iql
-        if self.config.iql_reward_normalization:
-            # From whole episodes of real data, never from synthetic segments.
-            iql_config = dataclasses.replace(iql_config, reward_scale=episode_return_scale(_merge(source, target)))
-        train_iql(train_sets, self.path("iql"), iql_config, batch_sizes=batch_sizes, action_low=low, action_high=high,
+        train_iql(train_sets, self.path("iql"), self._iql_config(), batch_sizes=batch_sizes, action_low=low, action_high=high,
                   eval_env=eval_env, task=self.spec.task, device=self.device, progress=self.progress, dataset_names=names)
         return {"agent": self.path("iql", "policy.zip"), "kind": "sb3"}, False
 
@@ -880,10 +906,15 @@ STAGES: dict[str, tuple[str, ...]] = {
 # The config sections each stage reads: a run's identity is the sections of its stages, so a setting
 # of another method (or a section added for one) never makes an existing run "another run".
 STAGE_SECTIONS: dict[str, tuple[str, ...]] = {
-    "data": ("data",), "prior": ("cedge", "prior_data"), "energies": ("cedge",), "planner": ("cedge", "planner_replan_every"),
+    "data": ("data",), "prior": ("cedge", "prior_data"), "energies": ("cedge",),
+    "planner": ("cedge", "planner_replan_every", "planner_rank"),
     "reward": ("reward",), "synthetic": ("cedge", "synthetic"), "iql": ("iql", "iql_reward_normalization"),
     "td3bc": ("td3bc",), "dara": ("dara",), "bosa": ("bosa",), "mobody": ("mobody", "dara"), "evaluate": ("eval",),
 }
+
+
+#: what a planner that ranks by a critic reads beside its own sections (the critic's IQL)
+CRITIC_SECTIONS = {"iql", "iql_reward_normalization"}
 
 
 def full_defaults() -> dict:
@@ -895,7 +926,10 @@ def run_identity(method: str, config: dict, defaults: dict | None = None) -> dic
     """The sections of a config dict (`PipelineConfig.to_dict()`) that ``method``'s stages read.
     With ``defaults`` (a default config's dict), sections and fields missing from ``config``
     (written before they existed) take their defaults: the values the code that wrote it ran with."""
-    sections = sorted({s for stage in STAGES[method] for s in STAGE_SECTIONS[stage]})
+    sections = {s for stage in STAGES[method] for s in STAGE_SECTIONS[stage]}
+    if "planner" in STAGES[method] and config.get("planner_rank") == "critic":
+        sections |= CRITIC_SECTIONS  # its critic is IQL's: only then does the planner read that section
+    sections = sorted(sections)
     if defaults is None:
         return {s: config.get(s) for s in sections}
     return {s: _with_defaults(config[s], defaults.get(s)) if s in config else defaults.get(s) for s in sections}

@@ -3,7 +3,9 @@
 For each observation, ``n_candidates`` segments are sampled from the current (inpainted) state,
 all environments and candidates in ONE batched sampler call; the candidate with the lowest return
 energy E2(tau_0, 0) is chosen (without energies: one candidate is drawn, a plain prior sample),
-and its first action, clipped to the action space, is executed.
+and its first action, clipped to the action space, is executed. With a ``critic`` (an IQL learner,
+e.g. trained on the target data) the candidate with the highest min(Q1, Q2)(s, a_0) is chosen
+instead: a learned value of the action the planner executes, where E2 rates the planned segment.
 
 Randomness: the planner owns a torch.Generator seeded with ``seed``; the same seed and the same
 sequence of calls give the same actions. ``deterministic=True`` re-seeds from (seed, observation
@@ -16,6 +18,8 @@ import dataclasses
 import os
 import zlib
 from typing import Any
+
+import hashlib
 
 import numpy as np
 import torch
@@ -30,6 +34,7 @@ from cedge_agent.threads import LoadAwareThreads
 
 OBS_Z_CLIP = 1e3  # normalized observations are clipped to this many data standard deviations
 PLANNER_JSON = "planner.json"
+CRITIC_FILE = "critic.pt"  # an IQL checkpoint (weights only) when the planner ranks by a critic
 
 
 def graph_batch(b: int, graph_sizes: set[int]) -> int:
@@ -62,11 +67,13 @@ class CEDGEPlanner:
         processes: P > 1 splits each decision's rows over P single-thread processes on CPU (this
             one and P - 1 workers it starts; cedge_agent.shards). On this project's 2-core CPU no
             faster than P threads (docs/RESULTS.md, stop 30). Actions match P = 1's to rounding.
+        critic: an IQL learner (cedge_agent.iql.IQL) whose critic ranks the candidates by Q(s, a_0)
+            instead of the return energy; None: the paper's ranking.
     """
 
     def __init__(self, prior: TrajectoryPrior, energies: EnergySet | None = None,
                  guidance: GuidanceConfig | None = None, action_space: spaces.Box | None = None,
-                 seed: int = 0, replan_every: int = 1, processes: int = 1) -> None:
+                 seed: int = 0, replan_every: int = 1, processes: int = 1, critic: Any = None) -> None:
         if not 1 <= int(replan_every) <= prior.horizon:
             raise ValueError(f"replan_every must be in [1, horizon={prior.horizon}], got {replan_every}")
         if int(processes) < 1:
@@ -88,6 +95,10 @@ class CEDGEPlanner:
             raise ValueError(f"action_space must be a Box of shape ({ad},), got {action_space}")
         self.action_space = action_space
         self.observation_space = spaces.Box(-np.inf, np.inf, (od,), np.float64)
+        if critic is not None and (critic.obs_dim, critic.act_dim) != (od, ad):
+            raise ValueError(f"critic: an IQL learner for obs {critic.obs_dim} / act {critic.act_dim}, the prior's are "
+                             f"obs {od} / act {ad}; train the critic on this task's data")
+        self.critic = critic
         for p in self.prior.parameters():
             p.requires_grad_(False)
         if self.energies is not None:
@@ -126,8 +137,9 @@ class CEDGEPlanner:
     def plan(self, obs: torch.Tensor, generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Env-scale observations (B, obs_dim) -> (first actions (B, act_dim) clipped, best normalized
         segments (B, H, obs+act))."""
-        # without a return energy to rank by, one candidate is all the planner can use
-        b, c = obs.shape[0], self.guidance.n_candidates if self.energies is not None else 1
+        # without a return energy or a critic to rank by, one candidate is all the planner can use
+        ranked = self.energies is not None or self.critic is not None
+        b, c = obs.shape[0], self.guidance.n_candidates if ranked else 1
         # |z| <= OBS_Z_CLIP: an observation far outside the data still plans to finite actions
         first = self.prior.normalizer.normalize(obs.to(self.device, torch.float32)).clamp(-OBS_Z_CLIP, OBS_Z_CLIP)
         graphs = len(self._graph_sizes)
@@ -156,7 +168,7 @@ class CEDGEPlanner:
             with self.threads.burst(measure=not new_graph):
                 out = self.sampler.sample(first_obs=first, generator=gen)
         traj = out.trajectories[: b * c].view(b, c, self.prior.horizon, -1)  # env-major rows: the padding comes last
-        if self.energies is not None:
+        if ranked:
             best = self.candidate_scores(obs, traj).argmin(dim=1)
         else:
             best = torch.zeros(b, dtype=torch.long, device=self.device)
@@ -166,11 +178,27 @@ class CEDGEPlanner:
 
     def candidate_scores(self, obs: torch.Tensor, traj: torch.Tensor) -> torch.Tensor:
         """Env-scale observations (B, obs_dim) and their normalized candidates (B, C, H, obs+act) ->
-        (B, C) scores; each env executes its lowest. The paper's rule: the return energy E2."""
+        (B, C) scores; each env executes its lowest. The paper's rule: the return energy E2; with a
+        critic, -min(Q1, Q2)(s, a_0)."""
         b, c = traj.shape[:2]
+        if self.critic is not None:
+            return -self.critic_values(obs, traj[:, :, 0, self.prior.obs_dim :])
         # the return energy alone ranks: the others run over every transition of every candidate
         # (the domain classifiers, the policy, a dynamics model's 512-wide MLP) for nothing
         return self.sampler.evaluate_energies(traj.reshape(b * c, *traj.shape[2:]), 0, names=("return",))["return"].view(b, c)
+
+    def critic_values(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """min(Q1, Q2)(s, a) of the critic for env-scale observations (B, obs_dim) and env-scale
+        candidate actions (B, C, act_dim) -> (B, C), in the critic's own scales."""
+        q = self.critic
+        b, c = actions.shape[:2]
+        s = (obs.float().cpu() - torch.as_tensor(q.obs_mean)) / torch.as_tensor(q.obs_std)
+        low, high = (torch.as_tensor(v, dtype=torch.float32) for v in (q.action_low, q.action_high))
+        # SB3's scale: the critic trained on data actions squashed to [-1, 1] and clipped off the bounds
+        a = (2.0 * (actions.float().cpu() - low) / (high - low) - 1.0).clamp(-1.0 + q.config.action_clip_eps,
+                                                                           1.0 - q.config.action_clip_eps)
+        sa = torch.cat([s[:, None].expand(b, c, -1), a], dim=-1).reshape(b * c, -1).to(q.device)
+        return q.q(sa).min(0).values.float().view(b, c).to(actions.device)
 
     def predict(self, observation: np.ndarray | dict, state: Any = None, episode_start: np.ndarray | None = None,
                 deterministic: bool = False) -> tuple[np.ndarray, Any]:
@@ -225,6 +253,10 @@ class CEDGEPlanner:
         os.makedirs(path, exist_ok=True)
         prior_hash = self.prior.save(os.path.join(path, "prior"))
         e_hash = self.energies.save(os.path.join(path, "energies")) if self.energies is not None else None
+        critic_sha = None
+        if self.critic is not None:
+            self.critic.save(os.path.join(path, CRITIC_FILE))
+            critic_sha = _file_sha256(os.path.join(path, CRITIC_FILE))
         save_json(os.path.join(path, PLANNER_JSON), {
             "kind": "cedge-planner", "guidance": dataclasses.asdict(self.guidance), "seed": self.seed,
             "replan_every": self.replan_every,
@@ -232,6 +264,7 @@ class CEDGEPlanner:
             "act_dim": self.prior.act_dim,
             "action_low": self.action_space.low.tolist(), "action_high": self.action_space.high.tolist(),
             "task": self.energies.task if self.energies is not None else "",
+            **({"critic_sha256": critic_sha} if critic_sha else {}),  # absent: the paper's ranking (files stay as before)
         })
 
     @classmethod
@@ -272,5 +305,22 @@ class CEDGEPlanner:
         if (prior.obs_dim, prior.act_dim) != (obs_dim, act_dim) or replan > prior.horizon:
             raise ValueError(f"{where}: sizes (obs {obs_dim}, act {act_dim}, replan_every {replan}) do not fit its prior "
                              f"(obs {prior.obs_dim}, act {prior.act_dim}, horizon {prior.horizon})")
+        critic = None
+        if meta.get("critic_sha256") is not None:
+            from cedge_agent.iql import IQL
+
+            critic_path = os.path.join(path, CRITIC_FILE)
+            if not os.path.isfile(critic_path) or _file_sha256(critic_path) != meta["critic_sha256"]:
+                raise ValueError(f"{path}: {CRITIC_FILE} is missing or differs from the hash in planner.json; "
+                                 f"the directory was modified (retrain the planner)")
+            critic = IQL.load(critic_path, device)
         space = spaces.Box(low.astype(np.float32), high.astype(np.float32))
-        return cls(prior, energies, g, space, seed, replan_every=replan, processes=processes)
+        return cls(prior, energies, g, space, seed, replan_every=replan, processes=processes, critic=critic)
+
+
+def _file_sha256(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()

@@ -72,6 +72,48 @@ def test_candidate_scores_decide_which_candidate_each_env_executes(planner):
     torch.testing.assert_close(p.candidate_scores(obs, traj), e)
 
 
+def _critic(src, seed=0):
+    """An IQL learner of the planner's sizes (random networks, the data's normalizer, bounds [-2, 2])."""
+    from cedge_agent.iql import IQL, IQLConfig
+
+    torch.manual_seed(seed)
+    obs = np.asarray(src["observations"], np.float32)
+    return IQL(17, 6, IQLConfig(hidden_dim=32), obs.mean(0), obs.std(0) + 0.1, action_low=-2.0, action_high=2.0)
+
+
+def test_a_critic_ranks_by_min_q_of_the_first_action_and_round_trips(planner, tmp_path):
+    p, _, src = planner
+    critic = _critic(src)
+    ranked = CEDGEPlanner(p.prior, p.energies, p.guidance, p.action_space, seed=3, critic=critic)
+    obs = torch.as_tensor(src["observations"][:2])
+    c = p.guidance.n_candidates
+    act, chosen = ranked.plan(obs, torch.Generator().manual_seed(0))
+    first = p.prior.normalizer.normalize(obs).repeat_interleave(c, 0)
+    traj = p.sampler.sample(first_obs=first, generator=torch.Generator().manual_seed(0)).trajectories.view(2, c, 4, 23)
+    # by hand: the critic's normalizer, actions from [-2, 2] to [-1, 1] (clipped off the bounds), the smaller Q
+    s = (obs.numpy() - critic.obs_mean) / critic.obs_std
+    a = np.clip(traj[:, :, 0, 17:].numpy() / 2.0, -1 + 1e-5, 1 - 1e-5)
+    sa = torch.as_tensor(np.concatenate([np.repeat(s[:, None], c, 1), a], -1).reshape(2 * c, -1), dtype=torch.float32)
+    with torch.no_grad():
+        q = torch.minimum(*critic.q(sa)).view(2, c)
+    best = traj[torch.arange(2), q.argmax(1)]
+    torch.testing.assert_close(chosen, best)
+    torch.testing.assert_close(act, best[:, 0, 17:].clamp(-1, 1))
+    assert not torch.equal(q.argmax(1), p.candidate_scores(obs, traj).argmin(1))  # another choice than E2's here
+    # saved and loaded, it acts the same; a critic changed on disk is refused
+    ranked.save(str(tmp_path / "p"))
+    again = CEDGEPlanner.load(str(tmp_path / "p"))
+    o = src["observations"][:3]
+    np.testing.assert_array_equal(ranked.predict(o, deterministic=True)[0], again.predict(o, deterministic=True)[0])
+    _critic(src, seed=1).save(str(tmp_path / "p" / "critic.pt"))
+    with pytest.raises(ValueError, match="critic.pt is missing or differs"):
+        CEDGEPlanner.load(str(tmp_path / "p"))
+    with pytest.raises(ValueError, match="critic: an IQL learner for obs 11"):
+        from cedge_agent.iql import IQL
+
+        CEDGEPlanner(p.prior, p.energies, p.guidance, p.action_space, critic=IQL(11, 3))
+
+
 def test_evaluate_energies_by_name_equals_the_full_evaluation_and_refuses_unknown_names(planner):
     p, _, src = planner
     x = p.sampler.sample(first_obs=p.prior.normalizer.normalize(torch.as_tensor(src["observations"][:3])),

@@ -155,6 +155,30 @@ def test_a_source_target_prior_for_cedge_is_diffusers_cache_entry_and_marks_the_
         resolve_config(spec, ["prior_data=target"])
 
 
+def test_a_planner_ranked_by_a_target_critic_trains_iql_on_the_target_data_and_marks_the_label(workspace, capsys):
+    from cedge_agent.iql import IQL
+    from cedge_agent.pipeline import RunSpec, load_agent, resolve_config, run_identity
+
+    run_dir, record = _train(workspace, "cedge-planner", "--no-eval", "--set", "planner_rank=critic",
+                             "iql.max_steps=40", run_name="planner-critic")
+    assert record["label"] == "cedge-planner+critic"
+    trained = IQL.load(str(run_dir / "critic" / "iql_final.pt"))
+    assert trained.step == 40 and not (run_dir / "critic" / "policy.zip").exists()
+    agent = load_agent(str(run_dir / "planner"))
+    torch.testing.assert_close(agent.critic.q.weights[0], trained.q.weights[0])
+    assert agent.predict(np.zeros(17, np.float32), deterministic=True)[0].shape == (6,)
+    # the critic's IQL settings are the run's only where it ranks by the critic
+    spec = RunSpec(task=TASK, method="cedge-planner", preset="smoke")
+    default, critic = resolve_config(spec), resolve_config(spec, ["planner_rank=critic"])
+    assert "planner_rank" not in default.to_dict()  # old records keep their hashes
+    assert "iql" in run_identity("cedge-planner", critic.to_dict()) and "iql" not in run_identity("cedge-planner", default.to_dict())
+    argv = ["--task", TASK, "--method", "cedge-planner", "--preset", "smoke", "--run-dir", str(run_dir),
+            "--prior-cache", str(workspace / "runs" / "priors"), "--no-eval", "--set", "planner_rank=critic"]
+    assert train_cli.main([*argv, "iql.max_steps=41"]) == 2
+    with pytest.raises(ValueError, match="planner_rank must be one of 'return', 'critic'"):
+        resolve_config(spec, ["planner_rank=q"])
+
+
 def test_the_cpu_preset_gives_halfcheetah_and_hopper_16_synthetic_rows_and_walker2d_the_papers_equal_batches():
     from cedge_agent.pipeline import RunSpec, resolve_config, run_label
 
