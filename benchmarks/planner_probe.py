@@ -15,8 +15,9 @@ differences come from the saved networks and the settings.
 --rank changes how ranked settings choose among the candidates: "return" (the planner's rule, the
 lowest return energy), "healthy" (first the candidates whose planned states stay longest inside
 the robot's healthy ranges, the env's own termination rule, then the lowest return energy),
-"critic" (the highest Q(s, a_0) of an IQL checkpoint, --critic PATH, e.g. one trained on the
-target data). Each decision's count of choices that differ from the return energy's is printed.
+"critic" (the highest min(Q1, Q2)(s, a_0) of an IQL checkpoint, --critic PATH, e.g. one trained
+on the target data: the planner's own ranking with `planner_rank=critic`). Each setting prints how
+many of its choices differ from the return energy's.
 """
 
 from __future__ import annotations
@@ -41,9 +42,9 @@ from odrl_envs.scores import normalized_score
 class RankedPlanner(CEDGEPlanner):
     """A planner whose ranked settings choose by another rule than the return energy (--rank)."""
 
-    def __init__(self, *args, rank: str = "return", healthy: dict | None = None, critic: IQL | None = None, **kwargs):
-        super().__init__(*args, **kwargs)
-        self.rank, self.healthy, self.critic = rank, healthy, critic
+    def __init__(self, *args, rank: str = "return", healthy: dict | None = None, **kwargs):
+        super().__init__(*args, **kwargs)  # rank "critic": the planner's own critic ranks (critic=...)
+        self.rank, self.healthy = rank, healthy
         self.changed = self.decisions = 0
 
     def alive_steps(self, traj: torch.Tensor) -> torch.Tensor:
@@ -60,16 +61,12 @@ class RankedPlanner(CEDGEPlanner):
         return torch.cumprod(ok.int(), dim=-1).sum(-1)
 
     def candidate_scores(self, obs: torch.Tensor, traj: torch.Tensor) -> torch.Tensor:
-        e_ret = super().candidate_scores(obs, traj)
+        e_ret = self.return_energies(traj)
         if self.rank == "healthy":
             alive = self.alive_steps(traj)
             scores = e_ret.masked_fill(alive < alive.max(dim=1, keepdim=True).values, float("inf"))
-        elif self.rank == "critic":
-            b, c = traj.shape[:2]
-            s0 = torch.as_tensor((obs.cpu().numpy() - self.critic.obs_mean) / self.critic.obs_std)
-            a0 = traj[:, :, 0, self.prior.obs_dim :].clamp(-1.0 + 1e-4, 1.0 - 1e-4).cpu()
-            sa = torch.cat([s0[:, None].expand(b, c, -1), a0], dim=-1).reshape(b * c, -1)
-            scores = -self.critic.q(sa).min(0).values.view(b, c).to(e_ret.device)
+        elif self.rank == "critic":  # the planner's own ranking by its critic
+            scores = super().candidate_scores(obs, traj)
         else:
             scores = e_ret
         self.changed += int((scores.argmin(1) != e_ret.argmin(1)).sum())
@@ -131,7 +128,8 @@ def main() -> None:
             guidance = (parse_setting(text, dataclasses.replace(base.guidance, **fields)) if ranked
                         else dataclasses.replace(base.guidance, **fields))
             planner = RankedPlanner(base.prior, base.energies if ranked else None, guidance, base.action_space,
-                                    seed=0, replan_every=args.replan_every, rank=args.rank, healthy=healthy, critic=critic)
+                                    seed=0, replan_every=args.replan_every, rank=args.rank, healthy=healthy,
+                                    critic=critic if ranked else None)
             started = time.perf_counter()
             episodes = [episode_score(planner, args.task, seed, args.max_episode_steps)
                         for seed in range(args.first_seed, args.first_seed + args.episodes)]

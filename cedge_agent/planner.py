@@ -15,11 +15,10 @@ bytes) on every call, so identical observations give identical actions.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import os
 import zlib
 from typing import Any
-
-import hashlib
 
 import numpy as np
 import torch
@@ -180,10 +179,14 @@ class CEDGEPlanner:
         """Env-scale observations (B, obs_dim) and their normalized candidates (B, C, H, obs+act) ->
         (B, C) scores; each env executes its lowest. The paper's rule: the return energy E2; with a
         critic, -min(Q1, Q2)(s, a_0)."""
-        b, c = traj.shape[:2]
         if self.critic is not None:
             return -self.critic_values(obs, traj[:, :, 0, self.prior.obs_dim :])
-        # the return energy alone ranks: the others run over every transition of every candidate
+        return self.return_energies(traj)
+
+    def return_energies(self, traj: torch.Tensor) -> torch.Tensor:
+        """(B, C, H, obs+act) normalized candidates -> (B, C) return energy E2 at k = 0."""
+        b, c = traj.shape[:2]
+        # the return energy alone: the others run over every transition of every candidate
         # (the domain classifiers, the policy, a dynamics model's 512-wide MLP) for nothing
         return self.sampler.evaluate_energies(traj.reshape(b * c, *traj.shape[2:]), 0, names=("return",))["return"].view(b, c)
 
