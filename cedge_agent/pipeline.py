@@ -124,7 +124,8 @@ class PipelineConfig:
     # How a planner chooses among its candidates: "return" (the paper's: the lowest return energy)
     # or "critic" (the highest min(Q1, Q2)(s, a_0) of IQL trained on the target data with the `iql`
     # section, in the run's critic/: on Hopper-gravity-0.5 the return-ranked planners fall within
-    # about 200 steps, where ranking by that critic kept the hopper up longer; docs/RESULTS.md, stop 43).
+    # about 200 steps, ranked by that critic three of five episodes lasted 267-300+ and two 147-150;
+    # not adopted by any preset yet; docs/RESULTS.md, stop 43).
     planner_rank: str = "return"
 
     def __post_init__(self) -> None:
