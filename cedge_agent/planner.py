@@ -15,7 +15,6 @@ bytes) on every call, so identical observations give identical actions.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import os
 import zlib
 from typing import Any
@@ -258,8 +257,10 @@ class CEDGEPlanner:
         e_hash = self.energies.save(os.path.join(path, "energies")) if self.energies is not None else None
         critic_sha = None
         if self.critic is not None:
+            from odrl_envs.datasets.behaviour import file_sha256
+
             self.critic.save(os.path.join(path, CRITIC_FILE))
-            critic_sha = _file_sha256(os.path.join(path, CRITIC_FILE))
+            critic_sha = file_sha256(os.path.join(path, CRITIC_FILE))
         save_json(os.path.join(path, PLANNER_JSON), {
             "kind": "cedge-planner", "guidance": dataclasses.asdict(self.guidance), "seed": self.seed,
             "replan_every": self.replan_every,
@@ -311,19 +312,13 @@ class CEDGEPlanner:
         critic = None
         if meta.get("critic_sha256") is not None:
             from cedge_agent.iql import IQL
+            from odrl_envs.datasets.behaviour import file_sha256
 
             critic_path = os.path.join(path, CRITIC_FILE)
-            if not os.path.isfile(critic_path) or _file_sha256(critic_path) != meta["critic_sha256"]:
+            if not os.path.isfile(critic_path) or file_sha256(critic_path) != meta["critic_sha256"]:
                 raise ValueError(f"{path}: {CRITIC_FILE} is missing or differs from the hash in planner.json; "
                                  f"the directory was modified (retrain the planner)")
             critic = IQL.load(critic_path, device)
         space = spaces.Box(low.astype(np.float32), high.astype(np.float32))
         return cls(prior, energies, g, space, seed, replan_every=replan, processes=processes, critic=critic)
 
-
-def _file_sha256(path: str) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
