@@ -2,7 +2,7 @@
 
     python benchmarks/termination_probe.py --task Hopper-gravity-0.5 --policy source --episodes 4
     python benchmarks/termination_probe.py --task Hopper-gravity-0.5 --policy behaviour-clone \
-        --planner runs/Hopper-gravity-0.5/cedge-planner-cpu-seed0/planner --episodes 5
+        --planner runs/Hopper-gravity-0.5/cedge-planner_critic-cpu-seed0/planner --episodes 5
 
 --policy source: the robot's shipped medium SAC (even episodes deterministic, odd ones sampled, as
 its data are). --policy behaviour-clone: the mean action of a planner's behaviour-policy energy

@@ -175,6 +175,13 @@ CPU_PLANNER_PRIOR_DATA = {"HalfCheetah": "source+target"}
 #: without it the planner scored 12.2 against 11.0 (episodes 174-194 steps against 164-182), with half
 #: the energies' training time; both stay below the unguided planner's 24.0 (docs/RESULTS.md, stop 41).
 CPU_PLANNER_WITHOUT_DYNAMICS = frozenset({"Hopper"})
+#: the cpu preset's candidate ranking for CEDGE-Planner (guided, and its unguided ablation) per robot
+#: where its dev task chose another than the paper's lowest return energy: on Hopper-gravity-0.5 every
+#: return-ranked episode ended at 163-194 steps, where the source gait tips the hopper back, and ranking
+#: by the min Q of IQL trained on the target data (planner_rank=critic) scored 29.4 against 12.2 over
+#: full 1,000-step episodes (one of five ran 817 steps; docs/RESULTS.md, stops 43-44). HalfCheetah's dev
+#: tasks met their targets with the paper's ranking; Walker2d and Ant were not measured and keep it.
+CPU_PLANNER_RANK = {"Hopper": "critic"}
 
 
 def preset_config(preset: str, task: str, seed: int = 0, device: str = "cpu") -> PipelineConfig:
@@ -482,11 +489,12 @@ def _without_dynamics(config: PipelineConfig) -> PipelineConfig:
 
 def resolve_config(spec: RunSpec, overrides: list[str] | None = None, config_file: str | None = None,
                    device: str = "cpu") -> PipelineConfig:
-    """Preset (for ``device``; at the cpu preset CEDGE-Planner's prior per robot), then the method's
+    """Preset (for ``device``; at the cpu preset CEDGE-Planner's prior and ranking per robot), then the method's
     guidance choice, then a config file's values, then the user's overrides."""
     config = preset_config(spec.preset, spec.task, spec.seed, device)
     if spec.preset == "cpu" and spec.method == "cedge-planner":
-        config = dataclasses.replace(config, prior_data=CPU_PLANNER_PRIOR_DATA.get(config.cedge.robot, "source"))
+        config = dataclasses.replace(config, prior_data=CPU_PLANNER_PRIOR_DATA.get(config.cedge.robot, "source"),
+                                     planner_rank=CPU_PLANNER_RANK.get(config.cedge.robot, "return"))
     g = config.cedge.guidance
     if spec.method == "diffuser":
         g = diffuser_guidance(config.cedge.robot, g)

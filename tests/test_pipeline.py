@@ -480,8 +480,8 @@ def test_the_cpu_preset_plans_hopper_without_the_dynamics_model_and_keeps_it_for
     # the paper's three energies, guiding as the cpu preset's do, and nothing of the dynamics model
     assert not cfg.cedge.energy.dynamics and g.dynamics_pull == 0.0 and g.dynamics_rollout == 0.0
     assert (g.use_domain, g.use_return, g.use_policy, g.guidance_scale, g.guidance_clip) == (True, True, True, 0.1, 0.1)
-    assert run_label(spec, cfg) == "cedge-planner"
-    assert spec.default_run_dir("runs", run_label(spec, cfg)).endswith("Hopper-gravity-0.5/cedge-planner-cpu-seed0")
+    assert run_label(spec, cfg) == "cedge-planner+critic"
+    assert spec.default_run_dir("runs", run_label(spec, cfg)).endswith("Hopper-gravity-0.5/cedge-planner_critic-cpu-seed0")
     # its energies are the unguided ablation's: one cached set serves both
     assert cfg.cedge.energy == resolve_config(RunSpec(task="Hopper-gravity-0.5", method="cedge-planner",
                                                       guidance="none", preset="cpu")).cedge.energy
@@ -494,7 +494,32 @@ def test_the_cpu_preset_plans_hopper_without_the_dynamics_model_and_keeps_it_for
     # the user's override still turns the pull back on
     spec, back = resolved("Hopper-gravity-0.5", "cedge-planner",
                           overrides=["cedge.energy.dynamics=true", "cedge.guidance.dynamics_pull=0.6"])
-    assert back.cedge.guidance.dynamics_pull == 0.6 and run_label(spec, back) == "cedge-planner+dyn"
+    assert back.cedge.guidance.dynamics_pull == 0.6 and run_label(spec, back) == "cedge-planner+dyn+critic"
+
+
+def test_the_cpu_preset_ranks_hopper_plans_by_a_target_critic_and_keeps_the_papers_ranking_elsewhere():
+    from cedge_agent.pipeline import RunSpec, resolve_config, run_identity, run_label
+
+    def resolved(task, method, guidance="all", preset="cpu", overrides=()):
+        spec = RunSpec(task=task, method=method, guidance=guidance, preset=preset)
+        return spec, resolve_config(spec, list(overrides))
+
+    # chosen on Hopper-gravity-0.5; the unguided ablation ranks its candidates the same way
+    for task in ("Hopper-gravity-0.5", "Hopper-friction-2.0"):
+        for guidance, label in (("all", "cedge-planner+critic"), ("none", "cedge-planner[none]+critic")):
+            spec, cfg = resolved(task, "cedge-planner", guidance)
+            assert cfg.planner_rank == "critic" and run_label(spec, cfg) == label
+            assert "iql" in run_identity("cedge-planner", cfg.to_dict())  # the critic's settings join the identity
+    for task in ("HalfCheetah-gravity-0.5", "Walker2d-gravity-0.5", "Ant-gravity-0.5"):  # the paper's
+        assert resolved(task, "cedge-planner")[1].planner_rank == "return"
+    for method in ("diffuser", "cedge-policy"):  # Diffuser ranks by its own value; a policy plans nothing
+        assert resolved("Hopper-gravity-0.5", method)[1].planner_rank == "return"
+    for preset in ("paper", "quickstart", "smoke"):  # only the cpu preset departs from the paper's ranking
+        assert resolved("Hopper-gravity-0.5", "cedge-planner", preset=preset)[1].planner_rank == "return"
+    # the user's override restores the paper's ranking, and the label and identity say so
+    spec, back = resolved("Hopper-gravity-0.5", "cedge-planner", overrides=["planner_rank=return"])
+    assert run_label(spec, back) == "cedge-planner" and "planner_rank" not in back.to_dict()
+    assert "iql" not in run_identity("cedge-planner", back.to_dict())
 
 
 def test_dynamics_pull_marks_the_label_and_run_dir_and_the_none_ablation_turns_it_off():
