@@ -39,8 +39,9 @@ def print_planner(label: str, run_dir: str, results: str = "eval") -> None:
     stages = json.load(open(os.path.join(run_dir, "run.json")))["stages"]
     hashes = "prior {} energies {}".format(stages["prior"]["outputs"]["content_hash"],
                                            stages["energies"]["outputs"]["content_hash"])
-    if results != "eval":
-        hashes = f"cut {result['extra']['max_episode_steps']}; {hashes}"
+    cut = result.get("extra", {}).get("max_episode_steps")
+    if results != "eval" and cut:
+        hashes = f"cut {cut}; {hashes}"
     print(f"  {label:40s} {sum(scores) / len(scores):6.2f}: "
           + ", ".join(f"{s:.1f} ({n})" for s, n in zip(scores, lengths)) + f"  [{hashes}]")
 

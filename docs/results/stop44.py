@@ -34,6 +34,9 @@ if __name__ == "__main__":
         print(task)
         for label, root, run, *results in runs:
             print_planner(label, os.path.join(root, task, run), *results)
+    print("Hopper-gravity-0.5, the critic-ranked CEDGE-Planner, evaluation seed 1 (other env starts and planner noise)")
+    print_planner("CEDGE-Planner, critic-ranked", os.path.join(STOP[44], "Hopper-gravity-0.5",
+                                                             "cedge-planner_critic-cpu-seed0"), "eval_seed1")
     print("Hopper-gravity-0.5, the critic-ranked CEDGE-Planner cut at 300 steps (stop 43)")
     print_planner("CEDGE-Planner, critic-ranked", os.path.join(STOP[43], "Hopper-gravity-0.5",
                                                              "cedge-planner_critic-cpu-seed0"), "eval_max300steps")
