@@ -124,8 +124,8 @@ class PipelineConfig:
     # How a planner chooses among its candidates: "return" (the paper's: the lowest return energy)
     # or "critic" (the highest min(Q1, Q2)(s, a_0) of IQL trained on the target data with the `iql`
     # section, in the run's critic/: on Hopper-gravity-0.5 the return-ranked planners fall within
-    # about 200 steps, ranked by that critic three of five episodes lasted 267-300+ and two 147-150;
-    # not adopted by any preset yet; docs/RESULTS.md, stop 43).
+    # about 200 steps, where ranked by that critic the planner scored 29.4 (21.2 at evaluation seed 1)
+    # against 12.2; the cpu preset ranks Hopper's planners so, CPU_PLANNER_RANK; docs/RESULTS.md, stops 43-44).
     planner_rank: str = "return"
 
     def __post_init__(self) -> None:
@@ -179,8 +179,10 @@ CPU_PLANNER_WITHOUT_DYNAMICS = frozenset({"Hopper"})
 #: where its dev task chose another than the paper's lowest return energy: on Hopper-gravity-0.5 every
 #: return-ranked episode ended at 163-194 steps, where the source gait tips the hopper back, and ranking
 #: by the min Q of IQL trained on the target data (planner_rank=critic) scored 29.4 against 12.2 over
-#: full 1,000-step episodes (one of five ran 817 steps; docs/RESULTS.md, stops 43-44). HalfCheetah's dev
-#: tasks met their targets with the paper's ranking; Walker2d and Ant were not measured and keep it.
+#: full 1,000-step episodes (one of five ran 817 steps; 25.3 over ten with evaluation seed 1), above the
+#: unguided planner under either ranking (19.4, 24.0) and Diffuser (11.2; docs/RESULTS.md, stops 43-44).
+#: HalfCheetah's dev tasks met their targets with the paper's ranking; Walker2d and Ant were not
+#: measured and keep it.
 CPU_PLANNER_RANK = {"Hopper": "critic"}
 
 
@@ -489,8 +491,8 @@ def _without_dynamics(config: PipelineConfig) -> PipelineConfig:
 
 def resolve_config(spec: RunSpec, overrides: list[str] | None = None, config_file: str | None = None,
                    device: str = "cpu") -> PipelineConfig:
-    """Preset (for ``device``; at the cpu preset CEDGE-Planner's prior and ranking per robot), then the method's
-    guidance choice, then a config file's values, then the user's overrides."""
+    """Preset (for ``device``; at the cpu preset CEDGE-Planner's prior and ranking per robot), then
+    the method's guidance choice, then a config file's values, then the user's overrides."""
     config = preset_config(spec.preset, spec.task, spec.seed, device)
     if spec.preset == "cpu" and spec.method == "cedge-planner":
         config = dataclasses.replace(config, prior_data=CPU_PLANNER_PRIOR_DATA.get(config.cedge.robot, "source"),
