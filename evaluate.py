@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import os
 import sys
 
@@ -60,21 +61,24 @@ def _evaluate(args) -> int:
     if os.path.exists(out_dir) and not os.path.isdir(out_dir):
         raise ValueError(f"--out {out_dir} is a file; results go to a directory (results.json, results.csv)")
     agent = load_agent(model_path, device=device, processes=args.processes)
-    check_agent_fits(agent, task, cross_task=args.cross_task)
-    # a read-only run (a shared or committed one, results going to --out) is evaluated without its lock
-    lockable = run_dir is not None and os.access(run_dir, os.W_OK)
-    with exclusive_run(run_dir, "evaluate.py") if lockable else contextlib.nullcontext():
-        cut = {"max_episode_steps": args.max_episode_steps} if args.max_episode_steps else None
-        result = evaluate(agent, task, episodes=args.episodes, seeds=args.seeds, n_envs=args.n_envs,
-                          deterministic=not args.stochastic, env_kwargs=cut)
-        result.extra = {"label": label, "agent": model_path}
-        if cut:
-            result.extra.update(cut)
-        if args.processes > 1:
-            result.extra["processes"] = args.processes  # actions match one process's to rounding only
-        json_path, csv_path = result.save(out_dir)
-    if hasattr(agent, "close"):
-        agent.close()  # a planner's worker processes
+    try:
+        check_agent_fits(agent, task, cross_task=args.cross_task)
+        # a read-only run (a shared or committed one, results going to --out) is evaluated without its lock
+        lockable = run_dir is not None and os.access(run_dir, os.W_OK)
+        with exclusive_run(run_dir, "evaluate.py") if lockable else contextlib.nullcontext():
+            check_replaces_only_a_rerun(out_dir, _evaluation_of(args, task), overwrite=args.overwrite)
+            cut = {"max_episode_steps": args.max_episode_steps} if args.max_episode_steps else None
+            result = evaluate(agent, task, episodes=args.episodes, seeds=args.seeds, n_envs=args.n_envs,
+                              deterministic=not args.stochastic, env_kwargs=cut)
+            result.extra = {"label": label, "agent": model_path}
+            if cut:
+                result.extra.update(cut)
+            if args.processes > 1:
+                result.extra["processes"] = args.processes  # actions match one process's to rounding only
+            json_path, csv_path = result.save(out_dir)
+    finally:
+        if hasattr(agent, "close"):
+            agent.close()  # a planner's worker processes, also when the evaluation is refused or fails
     for seed, scores in zip(result.seeds, result.normalized_scores):
         print(f"seed {seed}: normalized score {sum(scores) / len(scores):.1f} over {len(scores)} episodes")
     print(f"{result.task}: {result.mean_score:.1f} ± {result.std_score:.1f} (std over seeds); wrote {json_path} and {csv_path}")
@@ -82,6 +86,34 @@ def _evaluate(args) -> int:
         print(f"episodes cut at {args.max_episode_steps} steps: each score counts only the reward of those steps, "
               "so it is not comparable with full episodes (on tasks whose reward per step is positive, a lower bound)")
     return 0
+
+
+def _evaluation_of(args, task: str) -> dict:
+    """What an evaluation is, as its results.json records it: two equal ones score the same episodes."""
+    return {"task": task, "seeds": list(args.seeds), "episodes_per_seed": args.episodes,
+            "deterministic": not args.stochastic, "max_episode_steps": args.max_episode_steps}
+
+
+def check_replaces_only_a_rerun(out_dir: str, evaluation: dict, overwrite: bool = False) -> None:
+    """Refuse, before any episode runs, to write over out_dir/results.json when it holds another
+    evaluation (other task, seeds, episode count, action mode or cut): its episodes would be lost.
+    The same evaluation again replaces it (a rerun); ``overwrite`` replaces any."""
+    path = os.path.join(out_dir, "results.json")
+    if overwrite or not os.path.isfile(path):
+        return
+    try:
+        with open(path, encoding="utf-8") as f:
+            held = json.load(f)
+        found = {k: held[k] for k in ("task", "seeds", "episodes_per_seed", "deterministic")}
+        found["max_episode_steps"] = (held.get("extra") or {}).get("max_episode_steps")
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+        found = f"unreadable: {exc}"
+    if found != evaluation:
+        def describe(e) -> str:
+            return e if isinstance(e, str) else ", ".join(f"{k} {v}" for k, v in e.items())
+
+        raise ValueError(f"{path} holds another evaluation ({describe(found)}) that this one ({describe(evaluation)}) "
+                         "would replace; pass --out DIR to keep both, or --overwrite to replace it")
 
 
 def _results_dir_name(args, other_task: str | None) -> str:
@@ -130,6 +162,9 @@ def main(argv=None) -> int:
                        help="cut every episode at N steps (a quick look at a slow planner; default: the task's "
                             "1,000). Results go to eval_maxNsteps/ (which the report leaves out) and record N")
         p.add_argument("--out", default=None, help="results directory (default RUN/eval or next to the model)")
+        p.add_argument("--overwrite", action="store_true",
+                       help="replace results of another evaluation (other seeds, episodes, action mode or cut) "
+                            "in the results directory; without it they are kept and the command refused")
         args = p.parse_args(argv)
         handler = _evaluate
     try:

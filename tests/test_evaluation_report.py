@@ -211,3 +211,39 @@ def test_evaluate_cli_cuts_episodes_into_their_own_directory_and_the_report_skip
     os.rename(run / "eval_max7steps", run / cut)
     with pytest.raises(FileNotFoundError, match="evaluate.py"):
         build_report(str(tmp_path / "runs"))
+
+
+def test_evaluate_cli_keeps_another_evaluations_results_and_replaces_only_a_rerun(tmp_path, capsys):
+    import evaluate
+    from cedge_agent.iql import IQL, IQLConfig, export_sb3
+
+    learner = IQL(11, 3, IQLConfig(), obs_mean=np.zeros(11), obs_std=np.ones(11), action_low=-1.0, action_high=1.0)
+    model = export_sb3(learner, tmp_path / "iql" / "policy.zip")
+    results = tmp_path / "iql" / "eval_max5steps" / "results.json"
+
+    def run(*extra: str) -> int:
+        return evaluate.main(["--model", str(model), "--task", "Hopper-gravity-0.5", "--episodes", "2",
+                              "--max-episode-steps", "5", "--n-envs", "2", *extra])
+
+    assert run("--seeds", "3") == 0
+    first = results.read_bytes()
+    # other seeds, another episode count or sampled actions would lose seed 3's episodes: refused, kept
+    for other in (["--seeds", "4"], ["--seeds", "3", "--episodes", "3"], ["--seeds", "3", "--stochastic"]):
+        assert evaluate.main(["--model", str(model), "--task", "Hopper-gravity-0.5", "--episodes", "2",
+                              "--max-episode-steps", "5", "--n-envs", "2", *other]) == 2
+        err = capsys.readouterr().err
+        assert "holds another evaluation" in err and "--out DIR" in err and "--overwrite" in err
+        assert results.read_bytes() == first
+    # another task's results written with --out into the same directory: refused too
+    assert evaluate.main(["--model", str(model), "--task", "Hopper-friction-2.0", "--cross-task", "--episodes", "2",
+                          "--seeds", "3", "--max-episode-steps", "5", "--n-envs", "2",
+                          "--out", str(results.parent)]) == 2
+    assert "task Hopper-gravity-0.5" in capsys.readouterr().err and results.read_bytes() == first
+    assert run("--seeds", "3") == 0  # the same evaluation again is a rerun: it replaces (here: the same episodes)
+    assert json.loads(results.read_bytes())["lengths"] == json.loads(first)["lengths"]
+    assert run("--seeds", "4", "--out", str(tmp_path / "seed4")) == 0  # both kept
+    assert json.loads((tmp_path / "seed4" / "results.json").read_bytes())["seeds"] == [4]
+    assert run("--seeds", "4", "--overwrite") == 0
+    assert json.loads(results.read_bytes())["seeds"] == [4]
+    results.write_text("{not json")  # a damaged file is refused as well, naming what is wrong with it
+    assert run("--seeds", "4") == 2 and "unreadable" in capsys.readouterr().err
