@@ -156,7 +156,11 @@ def test_baselines_run_through_train_py_and_reload(method, zip_class, tmp_path, 
     agent_dir = {"td3bc": "td3bc", "bosa": "bosa", "mobody": "mobody"}.get(method, "iql")
     model = getattr(sb3, zip_class).load(run / agent_dir / "policy.zip", device="cpu")
     assert model.predict(np.zeros(17, np.float32), deterministic=True)[0].shape == (6,)
-    assert evaluate_cli.main(["--run", str(run), "--episodes", "1", "--seeds", "3", "--n-envs", "1"]) == 0
+    own = (run / "eval" / "results.json").read_bytes()
+    again = ["--run", str(run), "--episodes", "1", "--seeds", "3", "--n-envs", "1"]
+    assert evaluate_cli.main(again) == 2  # other seeds than the run's own evaluation: refused, which stays
+    assert (run / "eval" / "results.json").read_bytes() == own
+    assert evaluate_cli.main([*again, "--out", str(tmp_path / "seed3")]) == 0
     assert train_cli.main(argv) == 0  # a rerun skips every stage
 
 

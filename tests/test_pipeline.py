@@ -378,8 +378,10 @@ def test_a_moved_run_reads_its_own_artifacts(workspace, tmp_path):
     with open(dst / "run.json") as f:
         outputs = json.load(f)["stages"]["iql"]["outputs"]
     assert outputs["agent"] == os.path.join("iql", "policy.zip")  # relative to the run
-    assert evaluate_cli.main(["--run", str(dst), "--episodes", "1", "--seeds", "0", "--n-envs", "1"]) == 0
-    assert (dst / "eval" / "results.json").exists()
+    # a one-episode evaluation in place of the run's own (--overwrite), written into the moved run
+    assert evaluate_cli.main(["--run", str(dst), "--episodes", "1", "--seeds", "0", "--n-envs", "1", "--overwrite"]) == 0
+    with open(dst / "eval" / "results.json") as f:
+        assert json.load(f)["episodes_per_seed"] == 1
 
 
 def test_a_run_is_identified_by_the_config_sections_its_stages_read(tmp_path):
