@@ -179,8 +179,9 @@ CPU_PLANNER_WITHOUT_DYNAMICS = frozenset({"Hopper"})
 #: where its dev task chose another than the paper's lowest return energy: on Hopper-gravity-0.5 every
 #: return-ranked episode ended at 163-194 steps, where the source gait tips the hopper back, and ranking
 #: by the min Q of IQL trained on the target data (planner_rank=critic) scored 29.4 against 12.2 over
-#: full 1,000-step episodes (one of five ran 817 steps; 25.3 over ten with evaluation seed 1), above the
-#: unguided planner under either ranking (19.4, 24.0) and Diffuser (11.2; docs/RESULTS.md, stops 43-44).
+#: full 1,000-step episodes (one of five ran 817 steps); over ten (evaluation seeds 0 and 1) 25.3, above
+#: the unguided planner under either ranking (22.6 critic-ranked, 21.7 one candidate; inside one standard
+#: error) and Diffuser (11.2; docs/RESULTS.md, stops 43-45).
 #: HalfCheetah's dev tasks met their targets with the paper's ranking; Walker2d and Ant were not
 #: measured and keep it.
 CPU_PLANNER_RANK = {"Hopper": "critic"}
