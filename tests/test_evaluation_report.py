@@ -228,16 +228,14 @@ def test_evaluate_cli_keeps_another_evaluations_results_and_replaces_only_a_reru
     assert run("--seeds", "3") == 0
     first = results.read_bytes()
     # other seeds, another episode count or sampled actions would lose seed 3's episodes: refused, kept
+    # (a later option overrides run()'s own: argparse keeps the last value)
     for other in (["--seeds", "4"], ["--seeds", "3", "--episodes", "3"], ["--seeds", "3", "--stochastic"]):
-        assert evaluate.main(["--model", str(model), "--task", "Hopper-gravity-0.5", "--episodes", "2",
-                              "--max-episode-steps", "5", "--n-envs", "2", *other]) == 2
+        assert run(*other) == 2
         err = capsys.readouterr().err
         assert "holds another evaluation" in err and "--out DIR" in err and "--overwrite" in err
         assert results.read_bytes() == first
     # another task's results written with --out into the same directory: refused too
-    assert evaluate.main(["--model", str(model), "--task", "Hopper-friction-2.0", "--cross-task", "--episodes", "2",
-                          "--seeds", "3", "--max-episode-steps", "5", "--n-envs", "2",
-                          "--out", str(results.parent)]) == 2
+    assert run("--task", "Hopper-friction-2.0", "--cross-task", "--seeds", "3", "--out", str(results.parent)) == 2
     assert "task Hopper-gravity-0.5" in capsys.readouterr().err and results.read_bytes() == first
     assert run("--seeds", "3") == 0  # the same evaluation again is a rerun: it replaces (here: the same episodes)
     assert json.loads(results.read_bytes())["lengths"] == json.loads(first)["lengths"]
