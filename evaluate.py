@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import os
 import sys
 
@@ -32,7 +31,7 @@ def _evaluate(args) -> int:
     from cedge_agent.memory import keep_freed_memory
 
     keep_freed_memory()  # freed tensors' memory is reused, not faulted in again (cedge_agent.memory)
-    from odrl_envs.evaluation import evaluate
+    from odrl_envs.evaluation import check_replaces_only_a_rerun, evaluate
 
     device = check_device(args.device)
     run_dir = None
@@ -89,31 +88,9 @@ def _evaluate(args) -> int:
 
 
 def _evaluation_of(args, task: str) -> dict:
-    """What an evaluation is, as its results.json records it: two equal ones score the same episodes."""
-    return {"task": task, "seeds": list(args.seeds), "episodes_per_seed": args.episodes,
-            "deterministic": not args.stochastic, "max_episode_steps": args.max_episode_steps}
+    from odrl_envs.evaluation import evaluation_identity
 
-
-def check_replaces_only_a_rerun(out_dir: str, evaluation: dict, overwrite: bool = False) -> None:
-    """Refuse, before any episode runs, to write over out_dir/results.json when it holds another
-    evaluation (other task, seeds, episode count, action mode or cut): its episodes would be lost.
-    The same evaluation again replaces it (a rerun); ``overwrite`` replaces any."""
-    path = os.path.join(out_dir, "results.json")
-    if overwrite or not os.path.isfile(path):
-        return
-    try:
-        with open(path, encoding="utf-8") as f:
-            held = json.load(f)
-        found = {k: held[k] for k in ("task", "seeds", "episodes_per_seed", "deterministic")}
-        found["max_episode_steps"] = (held.get("extra") or {}).get("max_episode_steps")
-    except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
-        found = f"unreadable: {exc}"
-    if found != evaluation:
-        def describe(e) -> str:
-            return e if isinstance(e, str) else ", ".join(f"{k} {v}" for k, v in e.items())
-
-        raise ValueError(f"{path} holds another evaluation ({describe(found)}) that this one ({describe(evaluation)}) "
-                         "would replace; pass --out DIR to keep both, or --overwrite to replace it")
+    return evaluation_identity(task, args.seeds, args.episodes, not args.stochastic, args.max_episode_steps)
 
 
 def _results_dir_name(args, other_task: str | None) -> str:

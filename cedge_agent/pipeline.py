@@ -872,13 +872,17 @@ class Pipeline:
         return {"dir": self.path("dara"), **penalty_summary(clf, source, target)}, False
 
     def stage_evaluate(self) -> tuple[dict, bool]:
-        from odrl_envs.evaluation import evaluate
+        from odrl_envs.evaluation import check_replaces_only_a_rerun, evaluate, evaluation_identity
 
         agent_stage = agent_stage_of(self.spec.method)
         out = self.run.outputs(agent_stage)
-        agent = load_agent(out["agent"], device=self.device)
         ec = self.config.eval
         episodes = ec.planner_episodes if out["kind"] == "planner" else ec.episodes
+        # RUN/eval may already hold an evaluate.py evaluation of this run (after --no-eval): keep it
+        check_replaces_only_a_rerun(
+            self.path("eval"), evaluation_identity(self.spec.task, [self.spec.seed], episodes, True, ec.max_episode_steps),
+            fix=f"move {self.path('eval')} elsewhere to keep it and resume, or resume with --no-eval")
+        agent = load_agent(out["agent"], device=self.device)
         env_kwargs = {"max_episode_steps": ec.max_episode_steps} if ec.max_episode_steps else None
         result = evaluate(agent, self.spec.task, episodes=episodes, seeds=[self.spec.seed], n_envs=ec.n_envs,
                           env_kwargs=env_kwargs)

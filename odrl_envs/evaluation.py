@@ -75,6 +75,41 @@ class EvaluationResult:
         return json_path, csv_path
 
 
+def evaluation_identity(task: str, seeds, episodes_per_seed: int, deterministic: bool = True,
+                        max_episode_steps: int | None = None) -> dict:
+    """What an evaluation is, as its results.json records it: two equal ones score the same episodes.
+    A cut at the task's own episode limit is no cut (train.py records the limit, evaluate.py nothing)."""
+    task_id = resolve_task_id(task)
+    limit = gymnasium.spec(task_id).max_episode_steps
+    cut = None if max_episode_steps is None or (limit is not None and max_episode_steps >= limit) else max_episode_steps
+    return {"task": task_id, "seeds": [int(s) for s in seeds], "episodes_per_seed": int(episodes_per_seed),
+            "deterministic": bool(deterministic), "max_episode_steps": cut}
+
+
+def check_replaces_only_a_rerun(out_dir: str, evaluation: dict, overwrite: bool = False,
+                                fix: str = "pass --out DIR to keep both, or --overwrite to replace it") -> None:
+    """Refuse, before any episode runs, to write over out_dir/results.json when it holds another
+    evaluation (other task, seeds, episode count, action mode or cut; `evaluation_identity`): its
+    episodes would be lost. The same evaluation again replaces it (a rerun); ``overwrite`` replaces
+    any. ``fix`` is how the caller's user keeps both."""
+    path = os.path.join(out_dir, "results.json")
+    if overwrite or not os.path.isfile(path):
+        return
+    try:
+        with open(path, encoding="utf-8") as f:
+            held = json.load(f)
+        found = evaluation_identity(held["task"], held["seeds"], held["episodes_per_seed"], held["deterministic"],
+                                    (held.get("extra") or {}).get("max_episode_steps"))
+    except (OSError, ValueError, KeyError, TypeError, AttributeError, gymnasium.error.Error) as exc:
+        found = f"unreadable: {exc}"
+    if found != evaluation:
+        def describe(e) -> str:
+            return e if isinstance(e, str) else ", ".join(f"{k} {v}" for k, v in e.items())
+
+        raise ValueError(f"{path} holds another evaluation ({describe(found)}) that this one ({describe(evaluation)}) "
+                         f"would replace; {fix}")
+
+
 def rollout_returns(agent, env, episodes: int, seed: int = 0, *, deterministic: bool = True,
                     lengths: list[int] | None = None) -> np.ndarray:
     """Undiscounted returns of `episodes` episodes of `agent.predict` in one env.

@@ -245,3 +245,24 @@ def test_evaluate_cli_keeps_another_evaluations_results_and_replaces_only_a_reru
     assert json.loads(results.read_bytes())["seeds"] == [4]
     results.write_text("{not json")  # a damaged file is refused as well, naming what is wrong with it
     assert run("--seeds", "4") == 2 and "unreadable" in capsys.readouterr().err
+
+
+def test_a_cut_at_the_tasks_episode_limit_is_the_same_evaluation_as_no_cut(tmp_path):
+    from odrl_envs.evaluation import check_replaces_only_a_rerun, evaluation_identity
+
+    full = evaluation_identity("HalfCheetah-gravity-0.5", [0], 5)
+    assert full == evaluation_identity("HalfCheetah-gravity-0.5", (0,), 5, True, 1000)  # the limit: no cut
+    assert full == evaluation_identity("HalfCheetah-gravity-0.5", [0], 5, True, 5000)
+    assert evaluation_identity("HalfCheetah-gravity-0.5", [0], 5, True, 999)["max_episode_steps"] == 999
+    assert full["task"] == "HalfCheetah-gravity-0.5" and full["max_episode_steps"] is None
+    # train.py's evaluate stage records its cut as the limit (1000); evaluate.py's rerun of it records none
+    own = EvaluationResult(task="HalfCheetah-gravity-0.5", seeds=[0], episodes_per_seed=5, deterministic=True,
+                           returns=[[1.0] * 5], lengths=[[1000] * 5], normalized_scores=[[0.0] * 5], wall_time_s=1.0,
+                           extra={"max_episode_steps": 1000})
+    own.save(str(tmp_path))
+    check_replaces_only_a_rerun(str(tmp_path), full)  # a rerun: allowed
+    for other in (evaluation_identity("HalfCheetah-gravity-0.5", [0], 5, True, 300),
+                  evaluation_identity("HalfCheetah-gravity-0.5", [1], 5),
+                  evaluation_identity("HalfCheetah-gravity-0.5", [0], 5, False)):
+        with pytest.raises(ValueError, match="holds another evaluation .*keep both"):
+            check_replaces_only_a_rerun(str(tmp_path), other, fix="keep both")

@@ -368,6 +368,25 @@ def test_cross_task_evaluation_never_overwrites_the_runs_own_results(workspace, 
     assert tasks == {TASK, other}  # each result filed under the task it was measured on
 
 
+def test_train_py_keeps_an_evaluate_py_evaluation_in_the_runs_eval_and_evaluate_py_reruns_its_own(workspace, capsys):
+    run_dir, _ = _train(workspace, "iql", "--no-eval", run_name="iql-eval-kept")
+    cut = ["--episodes", "1", "--n-envs", "1", "--max-episode-steps", "25", "--out", str(run_dir / "eval")]
+    assert evaluate_cli.main(["--run", str(run_dir), "--seeds", "5", *cut]) == 0  # the smoke preset's cut, seed 5
+    kept = (run_dir / "eval" / "results.json").read_bytes()
+    argv = ["--task", TASK, "--method", "iql", "--preset", "smoke", "--run-dir", str(run_dir),
+            "--prior-cache", str(workspace / "runs" / "priors")]
+    assert train_cli.main(argv) == 2  # resumed with its evaluate stage: seed 0 would replace seed 5's episodes
+    err = capsys.readouterr().err
+    assert "holds another evaluation" in err and "seeds [5]" in err and "--no-eval" in err
+    assert (run_dir / "eval" / "results.json").read_bytes() == kept
+    (run_dir / "eval").rename(run_dir / "eval_seed5")  # as the error says: moved away, then resumed
+    assert train_cli.main(argv) == 0
+    own = json.loads((run_dir / "eval" / "results.json").read_bytes())
+    assert own["seeds"] == [0] and own["extra"]["max_episode_steps"] == 25
+    assert json.loads((run_dir / "eval_seed5" / "results.json").read_bytes())["seeds"] == [5]
+    assert evaluate_cli.main(["--run", str(run_dir), "--seeds", "0", *cut]) == 0  # the stage's own evaluation: a rerun
+
+
 def test_a_moved_run_reads_its_own_artifacts(workspace, tmp_path):
     import shutil
 
