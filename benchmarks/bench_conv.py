@@ -2,7 +2,6 @@
 
     python benchmarks/bench_conv.py                      # 1 thread, float32 and bfloat16
     python benchmarks/bench_conv.py --threads 2 --rows 64 640
-    python benchmarks/bench_conv.py --training-steps Walker2d:256 HalfCheetah:1024   # whole steps, each CPU's rule
 
 Shapes are the prior's levels (kernel 5): HalfCheetah (H = 4) 32/128/256 channels at L = 4/2/1,
 Walker2d and Hopper (H = 32) 32/64/128/256 at L = 32/16/8/4; rows 64 (one env's 64 candidates,
@@ -10,11 +9,6 @@ or a training batch) and 640 (10 envs). Each is timed forward only (the denoiser
 and forward + backward (training, and the energies' gradients in guidance), in the layout the
 U-Net keeps, (B, L, C): torch's kernel pays the transposes in and out. Printed: ms per call of
 each path, the path ``TemporalConv`` takes (``conv_path``), and whether it is the faster one.
-
-``--training-steps ROBOT:BATCH`` also times whole float32 training steps of the prior and of the
-return energy (``bench_peer_training.our_steps``: loss, optimizer, EMA) under the rule of an AVX-512
-CPU and of a narrower one, in alternating rounds in one process (this VM's speed drifts between
-processes and over minutes, so only interleaved rounds compare the two).
 """
 
 from __future__ import annotations
@@ -25,7 +19,6 @@ import sys
 
 import torch
 
-import cedge_agent.nets as nets
 from cedge_agent.nets import TemporalConv, conv_path
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -54,9 +47,6 @@ def main() -> None:
     ap.add_argument("--rows", type=int, nargs="+", default=[64, 640])
     ap.add_argument("--dtypes", nargs="+", default=["float32", "bfloat16"], choices=["float32", "bfloat16"])
     ap.add_argument("--reps", type=int, default=20)
-    ap.add_argument("--training-steps", nargs="*", default=[], metavar="ROBOT:BATCH",
-                    help="whole float32 training steps under each CPU's rule, e.g. Walker2d:256")
-    ap.add_argument("--rounds", type=int, default=4, help="alternating rounds of --training-steps")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -85,33 +75,6 @@ def main() -> None:
                               f"{'fwd+bwd' if backward else 'fwd':<9}{t_ours:>10.3f}{t_native:>10.3f}  "
                               f"{taken:<7}{'yes' if best else 'NO':<5}")
     print(f"TemporalConv takes the faster path in {n_ok} of {n_all} cases")
-    for spec in args.training_steps:
-        training_steps(spec, args.rounds)
-
-
-def training_steps(spec: str, rounds: int, reps: int = 5) -> None:
-    """Median ms of the prior's and the return energy's float32 training steps under each rule."""
-    from bench_peer_training import DIMS, our_steps
-
-    robot, _, batch = spec.partition(":")
-    if robot not in DIMS or not batch.isdigit():
-        raise SystemExit(f"--training-steps {spec!r}: expected ROBOT:BATCH with ROBOT one of {sorted(DIMS)}")
-    own = nets.CPU_CAPABILITY
-    times: dict[str, list[tuple[float, float]]] = {"AVX512": [], "AVX2": []}
-    try:
-        for _ in range(rounds):
-            for rule in times:
-                nets.CPU_CAPABILITY = rule
-                times[rule].append(our_steps(robot, int(batch), "float32", reps))
-    finally:
-        nets.CPU_CAPABILITY = own
-    med = {rule: [sorted(t[i] for t in v)[len(v) // 2] for i in (0, 1)] for rule, v in times.items()}
-    for rule, (p, r) in med.items():
-        mark = " (this CPU's)" if own.startswith("AVX512") == (rule == "AVX512") else ""
-        print(f"{robot} batch {batch}, rule of {rule}{mark}: prior step {p:.1f} ms, return-energy step {r:.1f} ms "
-              f"(medians of {rounds} rounds x {reps} steps)")
-    print(f"{robot} batch {batch}: the AVX2 rule takes {med['AVX2'][0] / med['AVX512'][0]:.2f}x the AVX-512 rule's "
-          f"prior step and {med['AVX2'][1] / med['AVX512'][1]:.2f}x its return-energy step")
 
 
 if __name__ == "__main__":

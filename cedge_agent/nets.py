@@ -82,32 +82,19 @@ def _linear_blc(x: torch.Tensor, w: torch.Tensor, bias: torch.Tensor | None) -> 
 # it, HalfCheetah's 64 candidates at L = 4, the matmul form is faster; single layers on an AVX2 CPU
 # agree: 64 x 32 x 64 -> 32 took 4.7 against 7.1 ms)
 NATIVE_CONV_MIN_WORK = 16_384
-# Without AVX-512 (docs/results/bench_conv_avx2zen3_stop46.txt) torch's kernel wins only on the long,
-# narrow levels and with more work: at L = 4 x 256 channels it took 1.7-1.8x the matmul form's
-# forward + backward (52 against 30 ms at 256 rows), at L = 8 it is level or slower, at L >= 16 with
-# 256+ rows it is 1.1-2.1x faster, and at 64 rows the two are level.
-NATIVE_CONV_MIN_WORK_AVX2 = 131_072
-NATIVE_CONV_MIN_LENGTH_AVX2 = 16
-CPU_CAPABILITY = torch.backends.cpu.get_cpu_capability()  # "AVX2", "AVX512", ...: fixed per machine
 
 
-def conv_path(x: torch.Tensor, c_in: int, kernel: int, capability: str | None = None) -> str:
+def conv_path(x: torch.Tensor, c_in: int, kernel: int) -> str:
     """Which kernel :class:`TemporalConv` runs on ``x`` (B, L, C_in): "im2col" or "conv1d".
 
     torch's convolution where it is measured faster: on CPU in float32, when no tap is dropped
-    (L > kernel // 2) and the input is large enough for this CPU's vector width (``capability``,
-    default the machine's own: AVX-512 CPUs from 16,384 rows x L x C_in, others from 131,072 and
-    L >= 16). bfloat16 on CPU (the matmul form is as fast or faster there: oneDNN's bfloat16
-    convolution is not), float64 and GPUs (not measured) keep the matmul form, as does every 1x1
-    convolution (a plain matmul). The choice never depends on timings or load.
+    (L > kernel // 2) and the input is large enough. bfloat16 on CPU (the matmul form is as fast or
+    faster there: oneDNN's bfloat16 convolution is not), float64 and GPUs (not measured) keep the
+    matmul form, as does every 1x1 convolution (a plain matmul).
     """
     b, length = x.shape[0], x.shape[1]
-    if not (x.device.type == "cpu" and _compute_dtype(x) == torch.float32 and kernel > 1 and length > kernel // 2):
-        return "im2col"
-    work = b * length * c_in
-    if (capability or CPU_CAPABILITY).startswith("AVX512"):
-        return "conv1d" if work >= NATIVE_CONV_MIN_WORK else "im2col"
-    if length >= NATIVE_CONV_MIN_LENGTH_AVX2 and work >= NATIVE_CONV_MIN_WORK_AVX2:
+    if (x.device.type == "cpu" and _compute_dtype(x) == torch.float32 and kernel > 1
+            and length > kernel // 2 and b * length * c_in >= NATIVE_CONV_MIN_WORK):
         return "conv1d"
     return "im2col"
 

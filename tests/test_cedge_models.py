@@ -108,19 +108,9 @@ def test_matmul_convolutions_equal_torch_convolutions(length):
 
 def test_temporal_conv_takes_torchs_kernel_where_measured_faster_with_the_same_result():
     conv = TemporalConv(32, 48, 5)
-    big, small = torch.randn(256, 32, 32, requires_grad=True), torch.randn(4, 32, 32)
-    assert conv_path(big, 32, 5) == "conv1d"  # float32 on CPU, long L, enough work for any CPU
+    big, small = torch.randn(64, 32, 32, requires_grad=True), torch.randn(4, 32, 32)
+    assert conv_path(big, 32, 5) == "conv1d"  # float32 on CPU, long L, enough work
     assert conv_path(small, 32, 5) == "im2col"  # too little work
-    # the vector width sets where torch's kernel wins: AVX-512 from 16,384 rows x L x C_in, narrower
-    # CPUs only on long levels with 8x the work (Walker2d's L = 4 x 256 channels: the matmul form)
-    for shape, wide, narrow in [((64, 32, 32), "conv1d", "im2col"), ((256, 16, 64), "conv1d", "conv1d"),
-                                ((640, 8, 128), "conv1d", "im2col"), ((640, 4, 256), "conv1d", "im2col"),
-                                ((1024, 4, 32), "conv1d", "im2col"), ((8, 32, 32), "im2col", "im2col")]:
-        x = torch.randn(*shape)
-        assert conv_path(x, shape[2], 5, capability="AVX512") == wide, shape
-        assert conv_path(x, shape[2], 5, capability="AVX512_VNNI") == wide, shape
-        assert conv_path(x, shape[2], 5, capability="AVX2") == narrow, shape
-        assert conv_path(x, shape[2], 5, capability="DEFAULT") == narrow, shape
     assert conv_path(torch.randn(640, 2, 32), 32, 5) == "im2col"  # L = 2: the matmul form drops taps
     assert conv_path(big.double(), 32, 5) == "im2col"
     assert conv_path(torch.randn(640, 32, 32), 32, 1) == "im2col"  # 1x1: a plain matmul
@@ -138,7 +128,7 @@ def test_temporal_conv_takes_torchs_kernel_where_measured_faster_with_the_same_r
     gx_ours, gw_ours = torch.autograd.grad(conv.im2col(big), (big, conv.weight), g)
     torch.testing.assert_close(gx_native, gx_ours, rtol=1e-4, atol=1e-4)
     torch.testing.assert_close(gw_native, gw_ours, rtol=1e-4, atol=1e-3)
-    assert y.is_contiguous() and y.shape == (256, 32, 48)
+    assert y.is_contiguous() and y.shape == (64, 32, 48)
 
 
 def test_unet_channels_compound_and_shapes_hold():
