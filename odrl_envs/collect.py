@@ -157,6 +157,11 @@ def _target(args) -> int:
     _report(path, meta)
     if args.finetune_steps:
         print(f"fine-tuned {args.finetune_steps} SAC steps in {meta['finetune_wall_s']:.0f} s before collecting")
+    from odrl_envs.datasets.store import target_quality_note
+
+    note = target_quality_note(meta)
+    if note:
+        print(f"note: {note}", file=sys.stderr)
     return 0
 
 

@@ -141,6 +141,9 @@ MIN_EVAL_EVERY = 100
 # ODRL's medium target data come from a policy at about a third of the target's expert return; on
 # the normalized scale (0 random, 100 expert) that is 33.3.
 TARGET_MEDIUM_SCORE = 100.0 / 3.0
+# ODRL's expert target data come from a policy near the task's expert reference return (normalized
+# 100); data count as expert from this score up (the same tolerance below it as the medium bands).
+TARGET_EXPERT_SCORE = 100.0 - D4RL_MEDIUM_TOLERANCE
 
 
 def config_from_json(stored: dict) -> BehaviourConfig:

@@ -243,19 +243,35 @@ def _build(name: str, kind: str, n: int, seed: int, ft: int | None, file: str, p
 
         ds = collect_target(name, n, finetune_steps=ft, seed=seed, policy_dir=policy_dir, progress=progress,
                             quality=quality)
-        detail = ds.metadata.get("quality_detail", {})
-        # a target-world policy was held to the band on 30 episodes; a fine-tuned one only has these data
-        fine_tuned = quality == "medium" and ds.metadata["behaviour_policy"]["env_id"] != name
-        if fine_tuned and not detail["in_odrl_medium_band"]:
-            from odrl_envs.datasets.behaviour import POLICY_DIR
-
-            low, high = detail["odrl_medium_band"]
-            print(f"odrl_envs: note: these medium data of {name} score {detail['normalized_score']:.1f}, outside ODRL's "
-                  f"medium band [{low:.1f}, {high:.1f}]; a policy trained there matches it: `python -m odrl_envs.collect "
-                  f"behaviour --task {name} --select data --init-from {os.path.join(POLICY_DIR, robot_of(name))}`",
-                  file=sys.stderr)
+        note = target_quality_note(ds.metadata)
+        if note:
+            print(f"odrl_envs: note: {note}", file=sys.stderr)
     ds.metadata = write_dataset(file, ds, ds.metadata)
     return ds
+
+
+def target_quality_note(meta: dict) -> str | None:
+    """What to tell the user when target data miss the quality they were asked for (None: they meet
+    it), with the way out. A target-world policy was held to the medium band on 30 episodes when it
+    was made; fine-tuned or expert data only have these episodes."""
+    from odrl_envs.datasets.behaviour import POLICY_DIR
+    from odrl_envs.datasets.collection import robot_of
+
+    task, detail, quality = meta["task"], meta.get("quality_detail", {}), meta.get("quality")
+    if quality == "expert":
+        if detail.get("in_odrl_expert_band", True):
+            return None
+        return (f"these expert data of {task} score {detail['normalized_score']:.1f} after {detail['finetune_steps']:,} "
+                f"SAC steps there, below ODRL's expert level ({detail['odrl_expert_min']:.1f} and up, the task's "
+                f"expert return near 100); a longer fine-tune may reach it: `python -m odrl_envs.collect target "
+                f"--task {task} --quality expert --finetune-steps N`")
+    fine_tuned = "odrl_medium_band" in detail and meta["behaviour_policy"]["env_id"] != task
+    if fine_tuned and not detail["in_odrl_medium_band"]:
+        low, high = detail["odrl_medium_band"]
+        return (f"these medium data of {task} score {detail['normalized_score']:.1f}, outside ODRL's medium band "
+                f"[{low:.1f}, {high:.1f}]; a policy trained there matches it: `python -m odrl_envs.collect behaviour "
+                f"--task {task} --select data --init-from {os.path.join(POLICY_DIR, robot_of(task))}`")
+    return None
 
 
 def _command(task: str, kind: str, n: int, seed: int, ft: int | None) -> str:
