@@ -195,7 +195,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     pol = sub.add_parser("policies", help="measure the shipped behaviour policies (the README's table)")
     pol.add_argument("--robots", nargs="+", default=None, choices=["HalfCheetah", "Hopper", "Walker2d", "Ant"])
-    pol.add_argument("--transitions", type=_COUNT, default=50_000, help="source data collected (4 envs) to score each policy")
+    pol.add_argument("--transitions", type=_COUNT, default=1_000_000,
+                     help="source data collected (16 envs, as the data store does) to score each policy (D4RL's size)")
     pol.add_argument("--threads", type=_THREADS, default=1, help="torch CPU threads")
     pol.set_defaults(func=_policies)
 

@@ -114,24 +114,23 @@ def test_shipped_policy_reproduces_its_first_recorded_evaluation(robot):
         assert first_episode() == ret
 
 
-# Hopper's data score 46.2 on the AMD EPYC it was selected on (D4RL 44.3). Strict marks: each must go
-# when a policy that meets the band ships.
-_OUTSIDE_D4RL: dict[str, str] = {}
-if not RECORDED:
-    # The same policies' 50,000 transitions collected with other kernels (AMD EPYC, see above): another
-    # sample of their data, which lands just past the band's top (62.1 + 8, 80.3 + 8).
-    _OUTSIDE_D4RL.update({"Walker2d": "data score 70.3 on AMD EPYC (64.2 on Intel AVX-512), above D4RL's 62.1 by 8.2",
-                          "Ant": "data score 88.7 on AMD EPYC (85.0 on Intel AVX-512), above D4RL's 80.3 by 8.4"})
-
-
-@pytest.mark.slow  # 50,000 transitions per robot: 15-33 s each on a 2-core AVX2 CPU (`pytest -m slow`)
-@pytest.mark.parametrize("robot", [pytest.param(r, marks=pytest.mark.xfail(strict=True, reason=_OUTSIDE_D4RL[r]))
-                                   if r in _OUTSIDE_D4RL else r for r in ROBOTS])
+@pytest.mark.slow  # 1,000,000 transitions per robot: 1-3 minutes each on a 2-core AVX2 CPU (`pytest -m slow`)
+@pytest.mark.parametrize("robot", ROBOTS)
 def test_shipped_policy_source_data_score_like_d4rl_medium(robot):
     # The data themselves (sampled actions, complete episodes), not a deterministic evaluation,
     # must lie within the tolerance of D4RL's medium-v2 dataset of the robot.
+    # At D4RL's size, as its figures are (B.DATA_SCORE_TRANSITIONS): smaller samples are too noisy
+    # for the band (on an AMD EPYC 50,000 transitions scored Walker2d's data 70.3, 1,000,000 62.0).
     score = B.data_score(robot)
     assert abs(score - B.D4RL_MEDIUM_SCORES[robot]) <= B.D4RL_MEDIUM_TOLERANCE, (robot, score)
+
+
+def test_the_cli_scores_policies_on_the_data_the_band_is_checked_on():
+    from odrl_envs import collect
+    from odrl_envs.datasets.collection import DEFAULT_SOURCE_ENVS
+
+    assert collect.build_parser().parse_args(["policies"]).transitions == B.DATA_SCORE_TRANSITIONS == 1_000_000
+    assert B.DATA_SCORE_ENVS == DEFAULT_SOURCE_ENVS  # the store's source files: the data the results are made on
 
 
 def test_policy_table_row_remeasures_the_recorded_mean_action_score():
