@@ -541,8 +541,9 @@ def load_behaviour_policy(robot: str, env=None, policy_dir: str | None = None):
 # collection's score averages its complete episodes, and the one each env leaves unfinished at the
 # budget is more often a long (good) one: with 16 envs and 20,000 transitions (1,250 steps per env)
 # Walker2d's data scored 46.6 where 200,000 scored 63.3. Smaller collections are too noisy for an
-# 8-point band: Walker2d's episodes spread by ~35 points and Ant's by ~35, so on an AMD EPYC 50,000 /
-# 200,000 / 1,000,000 transitions scored Walker2d's data 70.3 / 61.1 / 62.0 and Ant's 88.7 / 89.1 / 87.2.
+# 8-point band: Walker2d's and Ant's episode scores have a standard deviation of ~35 points, so on an
+# AMD EPYC 50,000 (4 envs) / 200,000 / 1,000,000 transitions scored Walker2d's data 70.3 / 61.1 / 62.0
+# and Ant's 88.7 / 89.1 / 87.2.
 DATA_SCORE_TRANSITIONS = 1_000_000
 DATA_SCORE_ENVS = 16
 

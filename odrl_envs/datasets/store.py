@@ -239,7 +239,7 @@ def _build(name: str, kind: str, n: int, seed: int, ft: int | None, file: str, p
 
         ds = collect_source(name, n, seed=seed, n_envs=DEFAULT_SOURCE_ENVS, policy_dir=policy_dir, progress=progress)
     else:
-        from odrl_envs.datasets.collection import collect_target, robot_of
+        from odrl_envs.datasets.collection import collect_target
 
         ds = collect_target(name, n, finetune_steps=ft, seed=seed, policy_dir=policy_dir, progress=progress,
                             quality=quality)
