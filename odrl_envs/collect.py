@@ -32,29 +32,33 @@ def _behaviour(args) -> int:
     torch.set_num_threads(args.threads)
     if (args.robot is None) == (args.task is None):
         raise ValueError("name either --robot R (a policy of the source world) or --task T (one of a target world), not both")
-    if (args.eval_episodes is not None or args.eval_every is not None) and args.select != "data":
-        raise ValueError("--eval-episodes and --eval-every set the evaluations of --select data; add --select data or drop them")
+    if (args.eval_episodes is not None or args.eval_every is not None) and args.select == "deterministic":
+        raise ValueError("--eval-episodes and --eval-every set the evaluations of --select data or expert; add one or drop them")
     episodes = {} if args.eval_episodes is None else {"eval_episodes": args.eval_episodes}
     if args.eval_every is not None:
         episodes["eval_every"] = args.eval_every
+    if args.select == "expert" and args.task is None:
+        raise ValueError("--select expert trains a target-world expert policy; name its world with --task T instead of --robot")
     if args.task is not None:
-        if args.select != "data":
-            raise ValueError(f"--task {args.task}: a target-world policy is selected by its data's score; add --select data")
-        config = BehaviourConfig.matching_target_medium(args.task, seed=args.seed, max_timesteps=args.max_timesteps, **episodes)
+        if args.select == "deterministic":
+            raise ValueError(f"--task {args.task}: a target-world policy is selected by its data's score; add --select "
+                             "data (ODRL's medium quality) or --select expert")
+        matching = BehaviourConfig.matching_target_expert if args.select == "expert" else BehaviourConfig.matching_target_medium
+        config = matching(args.task, seed=args.seed, max_timesteps=args.max_timesteps, **episodes)
     elif args.select == "data":
         config = BehaviourConfig.matching_d4rl(args.robot, seed=args.seed, max_timesteps=args.max_timesteps, **episodes)
     else:
         config = BehaviourConfig(robot=args.robot, seed=args.seed, max_timesteps=args.max_timesteps)
     if args.init_from:
         config = warm_start_config(config, args.init_from)
-    mode = "-data" if args.select == "data" else ""  # the two selections are different runs
+    mode = {"data": "-data", "expert": "-expert"}.get(args.select, "")  # the selections are different runs
     mode += "-warm" if args.init_from else ""
     name = config.world or config.robot
     run_dir = args.run_dir or os.path.join(".behaviour_runs", f"{name}{mode}-seed{args.seed}")
     export_dir = args.export_dir or default_export_dir(config)
     record = train_behaviour(config, run_dir, export_dir=export_dir, init_dir=args.init_from)
     print(
-        f"{name}: medium policy at {record['timesteps']} steps, {record['config']['eval_actions']} return "
+        f"{name}: {config.target_quality or 'medium'} policy at {record['timesteps']} steps, {record['config']['eval_actions']} return "
         f"{sum(record['eval_returns']) / len(record['eval_returns']):.1f}, normalized score "
         f"{record['eval_normalized_score']:.1f} ({config.env_id}'s reference returns); written to {export_dir}"
     )
@@ -174,19 +178,21 @@ def build_parser() -> argparse.ArgumentParser:
                    help="train in this robot's source world")
     b.add_argument("--task", default=None,
                    help="train in this target world instead (with --select data: until its sampled actions score "
-                        "a third of the way from random to expert, ODRL's medium target quality)")
+                        "a third of the way from random to expert, ODRL's medium target quality; with --select "
+                        "expert: until they score near the expert return, 100 +- 8)")
     b.add_argument("--seed", type=_SEED, default=0)
     b.add_argument("--max-timesteps", type=_COUNT, default=1_000_000)
     b.add_argument("--run-dir", default=None, help="checkpoints and logs (default .behaviour_runs/ROBOT-seedN or TASK-..., ROBOT-data-seedN with --select data)")
-    b.add_argument("--export-dir", default=None, help="where the finished policy goes (default: inside the package, policies/ROBOT or policies/targets/TASK)")
+    b.add_argument("--export-dir", default=None, help="where the finished policy goes (default: inside the package, policies/ROBOT, policies/targets/TASK or, with --select expert, policies/experts/TASK)")
     b.add_argument("--threads", type=_THREADS, default=1, help="torch CPU threads")
-    b.add_argument("--select", choices=["deterministic", "data"], default="deterministic",
+    b.add_argument("--select", choices=["deterministic", "data", "expert"], default="deterministic",
                    help="deterministic: stop when the mean-action score is medium [35, 65]; data: when the "
-                        "sampled-action score (what the data hold) reaches D4RL's medium-v2 dataset score +- 8")
+                        "sampled-action score (what the data hold) reaches D4RL's medium-v2 dataset score +- 8 "
+                        "(with --task: ODRL's medium target quality); expert (with --task): ODRL's expert quality")
     b.add_argument("--eval-episodes", type=cli_int(1, 1000), default=None,
-                   help="episodes per evaluation with --select data (default 30)")
+                   help="episodes per evaluation with --select data or expert (default 30)")
     b.add_argument("--eval-every", type=_EVAL_EVERY, default=None,
-                   help="SAC steps between evaluations with --select data (default 10,000; fewer for a warm start "
+                   help="SAC steps between evaluations with --select data or expert (default 10,000; fewer for a warm start "
                         "that crosses the band within a few thousand steps)")
     b.add_argument("--init-from", default=None, metavar="POLICY_DIR",
                    help="start from this policy directory's weights (e.g. the shipped one, copied first: the export "

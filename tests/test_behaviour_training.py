@@ -210,10 +210,34 @@ def test_a_target_medium_config_trains_in_the_target_world_to_a_third_of_its_exp
     assert config_from_json(record).env_id == "Hopper-source"
 
 
+def test_a_target_expert_config_trains_toward_the_expert_return_and_says_so_when_it_falls_short(tmp_path):
+    from odrl_envs import collect
+    from odrl_envs.datasets.behaviour import default_export_dir
+
+    config = BehaviourConfig.matching_target_expert("Hopper-gravity-0.5", seed=3)
+    assert (config.band_low, config.stop_score, config.band_high) == (92.0, 100.0, 108.0)
+    assert (config.world, config.eval_actions, config.eval_episodes, config.seed) == ("Hopper-gravity-0.5", "stochastic", 30, 3)
+    assert [c.target_quality for c in (config, BehaviourConfig.matching_target_medium("Hopper-gravity-0.5"),
+                                       BehaviourConfig.matching_d4rl("Hopper"))] == ["expert", "medium", None]
+    assert behaviour_command(config) == "python -m odrl_envs.collect behaviour --task Hopper-gravity-0.5 --seed 3 --select expert"
+    # its own place: a medium target-world policy of the same task ships in targets/
+    assert default_export_dir(config) == os.path.join(POLICY_DIR, "experts", "Hopper-gravity-0.5")
+    parsed = collect.build_parser().parse_args(["behaviour", "--task", "Hopper-gravity-0.5", "--select", "expert", "--seed", "3"])
+    assert BehaviourConfig.matching_target_expert(parsed.task, seed=parsed.seed, max_timesteps=parsed.max_timesteps) == config
+    # a few hundred steps are no expert: the run ends naming the band it missed and its log
+    short = BehaviourConfig.matching_target_expert("Hopper-gravity-0.5", max_timesteps=200, eval_every=200, eval_episodes=1,
+                                                   learning_starts=100)
+    torch.set_num_threads(1)
+    with pytest.raises(RuntimeError, match=r"Hopper-gravity-0.5: no evaluation reached the expert band \[92.0, 108.0\]"):
+        train_behaviour(short, str(tmp_path / "run"), export_dir=str(tmp_path / "export"))
+    assert not os.path.exists(tmp_path / "export")
+
+
 @pytest.mark.parametrize("argv, message", [
     (["behaviour", "--robot", "Hopper", "--task", "Hopper-gravity-0.5", "--select", "data"], "not both"),
     (["behaviour"], "name either --robot"),
     (["behaviour", "--task", "Hopper-gravity-0.5"], "selected by its data's score; add --select data"),
+    (["behaviour", "--robot", "Hopper", "--select", "expert"], "name its world with --task T"),
 ])
 def test_the_behaviour_cli_refuses_an_unclear_world(argv, message):
     from odrl_envs import collect

@@ -84,11 +84,11 @@ def test_target_qualities_random_medium_expert_on_small_budgets(tmp_path, monkey
         scores[quality] = ds.metadata["normalized_score"]
         if quality == "expert":  # 300 steps are no expert: the data say so, and the store tells how to get there
             detail = ds.metadata["quality_detail"]
-            assert detail["odrl_expert_min"] == 92.0 and "odrl_medium_band" not in detail
+            assert detail["odrl_expert_band"] == [92.0, 108.0] and "odrl_medium_band" not in detail
             assert detail["in_odrl_expert_band"] is False and detail["normalized_score"] < 92.0
             err = capsys.readouterr().err
-            assert f"expert data of Hopper-gravity-0.5 score {detail['normalized_score']:.1f} after 300 SAC steps" in err
-            assert "--quality expert --finetune-steps N" in err
+            assert f"expert data of Hopper-gravity-0.5 score {detail['normalized_score']:.1f} (after 300 SAC steps" in err
+            assert "collect behaviour --task Hopper-gravity-0.5 --select expert" in err
     assert scores["random"] < scores["medium"]  # uniform actions fall at once
     files = sorted(p.name for p in (tmp_path / "target").glob("*.hdf5"))
     assert files == ["Hopper-gravity-0.5_expert_n300_ft300_seed0.hdf5", "Hopper-gravity-0.5_n300_ft0_seed0.hdf5",
@@ -126,17 +126,19 @@ def test_every_robot_collects_all_three_target_qualities(task, tmp_path, monkeyp
 
 
 def test_target_quality_note_names_what_the_data_miss_and_nothing_when_they_meet_it():
-    from odrl_envs.datasets.collection import _target_expert_floor, _target_medium_band
+    from odrl_envs.datasets.collection import _target_expert_band, _target_medium_band
     from odrl_envs.datasets.store import target_quality_note
 
     def meta(quality, score, world, detail):
         return {"task": "Hopper-gravity-0.5", "quality": quality, "behaviour_policy": {"env_id": world},
                 "quality_detail": {"finetune_steps": 300_000, "normalized_score": score, **detail(score)}}
 
-    assert target_quality_note(meta("expert", 92.0, "Hopper-source", _target_expert_floor)) is None
-    assert target_quality_note(meta("expert", 130.0, "Hopper-source", _target_expert_floor)) is None
-    note = target_quality_note(meta("expert", 91.9, "Hopper-source", _target_expert_floor))
-    assert note.startswith("these expert data of Hopper-gravity-0.5 score 91.9 after 300,000 SAC steps")
+    for score in (92.0, 100.0, 108.0):
+        assert target_quality_note(meta("expert", score, "Hopper-source", _target_expert_band)) is None
+    for score in (91.9, 108.1):
+        note = target_quality_note(meta("expert", score, "Hopper-source", _target_expert_band))
+        assert note.startswith(f"these expert data of Hopper-gravity-0.5 score {score:.1f} (after 300,000 SAC steps")
+        assert "outside ODRL's expert band [92.0, 108.0]" in note
     # medium: a fine-tuned source policy is told when its data leave [25.3, 41.3]; a policy trained
     # in the target world (held to the band when it was made) and random data are not
     assert target_quality_note(meta("medium", 30.0, "Hopper-source", _target_medium_band)) is None

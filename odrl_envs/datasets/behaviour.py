@@ -121,6 +121,22 @@ class BehaviourConfig:
                   "band_high": TARGET_MEDIUM_SCORE + D4RL_MEDIUM_TOLERANCE, "world": task}
         return cls(robot=task.split("-")[0], **{**fields, **overrides})
 
+    @classmethod
+    def matching_target_expert(cls, task: str, **overrides) -> "BehaviourConfig":
+        """As :meth:`matching_target_medium`, for ODRL's expert target quality: training stops at the
+        first evaluation in [TARGET_EXPERT_SCORE, band top] (band: +- the same tolerance)."""
+        band = {"stop_score": TARGET_EXPERT_SCORE, "band_low": TARGET_EXPERT_SCORE - D4RL_MEDIUM_TOLERANCE,
+                "band_high": TARGET_EXPERT_SCORE + D4RL_MEDIUM_TOLERANCE}
+        return cls.matching_target_medium(task, **{**band, **overrides})
+
+    @property
+    def target_quality(self) -> str | None:
+        """ODRL's target quality a target-world config trains toward ("medium" or "expert"); None
+        for a source-world policy."""
+        if self.world is None:
+            return None
+        return "expert" if self.stop_score >= TARGET_EXPERT_SCORE else "medium"
+
     @property
     def env_id(self) -> str:
         """The gymnasium id of the world this policy trains and is scored in."""
@@ -141,9 +157,9 @@ MIN_EVAL_EVERY = 100
 # ODRL's medium target data come from a policy at about a third of the target's expert return; on
 # the normalized scale (0 random, 100 expert) that is 33.3.
 TARGET_MEDIUM_SCORE = 100.0 / 3.0
-# ODRL's expert target data come from a policy near the task's expert reference return (normalized
-# 100); data count as expert from this score up (the same tolerance below it as the medium bands).
-TARGET_EXPERT_SCORE = 100.0 - D4RL_MEDIUM_TOLERANCE
+# ODRL's expert target data come from a policy near the task's expert reference return: normalized
+# 100, held to the same +- tolerance as the medium bands.
+TARGET_EXPERT_SCORE = 100.0
 
 
 def config_from_json(stored: dict) -> BehaviourConfig:
@@ -413,7 +429,7 @@ def train_behaviour(config: BehaviourConfig, run_dir: str, export_dir: str | Non
         writer.close()
     if state["candidate"] is None:
         raise RuntimeError(
-            f"{config.env_id}: no evaluation reached the medium band "
+            f"{config.env_id}: no evaluation reached the {config.target_quality or 'medium'} band "
             f"[{config.band_low}, {config.band_high}] within {config.max_timesteps} steps; see {run_dir}/{LOG_FILE}"
         )
     state["done"] = True
@@ -457,9 +473,10 @@ def export_policy(config: BehaviourConfig, run_dir: str, export_dir: str | None 
 
 def default_export_dir(config: BehaviourConfig) -> str:
     """Where a finished policy goes by default: the package's `policies/{robot}` for a source
-    policy, `policies/targets/{task}` for a target-world one."""
+    policy, `policies/targets/{task}` for a target-world medium one, `policies/experts/{task}` for
+    an expert one."""
     if config.world is not None:
-        return os.path.join(POLICY_DIR, "targets", config.world)
+        return os.path.join(POLICY_DIR, "targets" if config.target_quality == "medium" else "experts", config.world)
     return os.path.join(POLICY_DIR, config.robot)
 
 
@@ -491,6 +508,8 @@ def behaviour_command(config: BehaviourConfig) -> str:
     if config.world is not None:
         if config == BehaviourConfig.matching_target_medium(config.world, seed=config.seed, max_timesteps=config.max_timesteps):
             return cmd + " --select data" + note
+        if config == BehaviourConfig.matching_target_expert(config.world, seed=config.seed, max_timesteps=config.max_timesteps):
+            return cmd + " --select expert" + note
         return cmd + "  # not a CLI config: see config"
     if config == BehaviourConfig.matching_d4rl(config.robot, seed=config.seed, max_timesteps=config.max_timesteps):
         return cmd + " --select data" + note

@@ -398,12 +398,13 @@ def _target_medium_band(score: float | None) -> dict[str, Any]:
     return {"odrl_medium_band": band, "in_odrl_medium_band": score is not None and band[0] <= score <= band[1]}
 
 
-def _target_expert_floor(score: float | None) -> dict[str, Any]:
-    """ODRL's expert target quality as the lowest normalized score its data may have (near the
-    task's expert reference return, 100), and whether the data reach it."""
-    from odrl_envs.datasets.behaviour import TARGET_EXPERT_SCORE
+def _target_expert_band(score: float | None) -> dict[str, Any]:
+    """ODRL's expert target quality as a band of the data's normalized score (near the task's
+    expert reference return, +- the same tolerance), and whether the data lie in it."""
+    from odrl_envs.datasets.behaviour import D4RL_MEDIUM_TOLERANCE, TARGET_EXPERT_SCORE
 
-    return {"odrl_expert_min": TARGET_EXPERT_SCORE, "in_odrl_expert_band": score is not None and score >= TARGET_EXPERT_SCORE}
+    band = [TARGET_EXPERT_SCORE - D4RL_MEDIUM_TOLERANCE, TARGET_EXPERT_SCORE + D4RL_MEDIUM_TOLERANCE]
+    return {"odrl_expert_band": band, "in_odrl_expert_band": score is not None and band[0] <= score <= band[1]}
 
 
 def _policy_identity(info: dict, policy_dir: str) -> dict[str, Any]:
@@ -622,7 +623,7 @@ def collect_target(
             "finetune_steps": int(finetune_steps),
             "return_mean": returns_meta["return_mean"],
             "normalized_score": returns_meta["normalized_score"],
-            **(_target_expert_floor if quality == "expert" else _target_medium_band)(returns_meta["normalized_score"]),
+            **(_target_expert_band if quality == "expert" else _target_medium_band)(returns_meta["normalized_score"]),
         },
         "collect_wall_s": stats["wall_s"],
         "software": software_versions(),

@@ -261,10 +261,13 @@ def target_quality_note(meta: dict) -> str | None:
     if quality == "expert":
         if detail.get("in_odrl_expert_band", True):
             return None
-        return (f"these expert data of {task} score {detail['normalized_score']:.1f} after {detail['finetune_steps']:,} "
-                f"SAC steps there, below ODRL's expert level ({detail['odrl_expert_min']:.1f} and up, the task's "
-                f"expert return near 100); a longer fine-tune may reach it: `python -m odrl_envs.collect target "
-                f"--task {task} --quality expert --finetune-steps N`")
+        low, high = detail["odrl_expert_band"]
+        return (f"these expert data of {task} score {detail['normalized_score']:.1f} (after {detail['finetune_steps']:,} "
+                f"SAC steps there), outside ODRL's expert band [{low:.1f}, {high:.1f}]; a policy trained there to it "
+                f"(resumable, selected by its data): `python -m odrl_envs.collect behaviour --task {task} --select "
+                f"expert --init-from {os.path.join(POLICY_DIR, robot_of(task))}`, then `python -m odrl_envs.collect "
+                f"target --task {task} --quality expert --policy-dir {os.path.join(POLICY_DIR, 'experts', task)} "
+                f"--finetune-steps 0`")
     fine_tuned = "odrl_medium_band" in detail and meta["behaviour_policy"]["env_id"] != task
     if fine_tuned and not detail["in_odrl_medium_band"]:
         low, high = detail["odrl_medium_band"]
