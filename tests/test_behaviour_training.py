@@ -269,3 +269,15 @@ def test_a_target_world_policy_is_scored_there_and_its_data_carry_its_quality(tm
     assert meta["quality"] == "medium" and meta["finetune_steps"] == 0
     assert meta["behaviour_policy"]["env_id"] == "Hopper-gravity-0.5"
     assert meta["behaviour_policy"]["eval_normalized_score"] == record["eval_normalized_score"]
+    # the same policy collected as expert data from the CLI (`--policy-dir --finetune-steps 0`): the
+    # same episodes, labelled with the quality asked for and its band
+    from odrl_envs import collect
+    from odrl_envs.datasets import read_dataset
+
+    out = tmp_path / "expert.hdf5"
+    assert collect.main(["target", "--task", "Hopper-gravity-0.5", "--quality", "expert", "--transitions", "1000",
+                         "--policy-dir", export, "--finetune-steps", "0", "--out", str(out)]) == 0
+    expert = read_dataset(str(out))
+    np.testing.assert_array_equal(expert["actions"], data["actions"])
+    assert expert.metadata["quality"] == "expert" and expert.metadata["behaviour_policy"]["env_id"] == "Hopper-gravity-0.5"
+    assert expert.metadata["quality_detail"]["odrl_expert_band"] == [92.0, 108.0]
