@@ -1,6 +1,6 @@
-"""Medium behaviour policies: SB3 SAC trained in a source world until it reaches D4RL-medium level,
-or in a target world until it reaches ODRL's medium target quality (a third of the way from the
-target's random to its expert reference return).
+"""Behaviour policies: SB3 SAC trained in a source world until it reaches D4RL-medium level, or in
+a target world until it reaches ODRL's medium target quality (a third of the way from the
+target's random to its expert reference return) or its expert quality (near that expert return).
 
 Training is resumable: every evaluation writes a checkpoint (network and optimizer weights,
 entropy coefficient, counters) and the replay buffer, each to a temporary name that is then
@@ -489,7 +489,7 @@ def shipped_target_policy(task: str) -> str | None:
 
 
 def behaviour_command(config: BehaviourConfig) -> str:
-    """The `collect behaviour` command line that trains `config` (the CLI's two selections)."""
+    """The `collect behaviour` command line that trains `config` (the CLI's selections)."""
     where = f"--task {config.world}" if config.world is not None else f"--robot {config.robot}"
     cmd = f"python -m odrl_envs.collect behaviour {where} --seed {config.seed}"
     if config.max_timesteps != BehaviourConfig.max_timesteps:
