@@ -126,22 +126,22 @@ def test_every_robot_collects_all_three_target_qualities(task, tmp_path, monkeyp
 
 
 def test_target_quality_note_names_what_the_data_miss_and_nothing_when_they_meet_it():
-    from odrl_envs.datasets.collection import _target_expert_band, _target_medium_band
+    from odrl_envs.datasets.collection import _target_band
     from odrl_envs.datasets.store import target_quality_note
 
-    def meta(quality, score, world, detail):
+    def meta(quality, score, world):
         return {"task": "Hopper-gravity-0.5", "quality": quality, "behaviour_policy": {"env_id": world},
-                "quality_detail": {"finetune_steps": 300_000, "normalized_score": score, **detail(score)}}
+                "quality_detail": {"finetune_steps": 300_000, "normalized_score": score, **_target_band(quality, score)}}
 
     for score in (92.0, 100.0, 108.0):
-        assert target_quality_note(meta("expert", score, "Hopper-source", _target_expert_band)) is None
+        assert target_quality_note(meta("expert", score, "Hopper-source")) is None
     for score in (91.9, 108.1):
-        note = target_quality_note(meta("expert", score, "Hopper-source", _target_expert_band))
+        note = target_quality_note(meta("expert", score, "Hopper-source"))
         assert note.startswith(f"these expert data of Hopper-gravity-0.5 score {score:.1f} (after 300,000 SAC steps")
         assert "outside ODRL's expert band [92.0, 108.0]" in note
     # medium: a fine-tuned source policy is told when its data leave [25.3, 41.3]; a policy trained
     # in the target world (held to the band when it was made) and random data are not
-    assert target_quality_note(meta("medium", 30.0, "Hopper-source", _target_medium_band)) is None
-    assert "outside ODRL's medium band [25.3, 41.3]" in target_quality_note(meta("medium", 41.4, "Hopper-source", _target_medium_band))
-    assert target_quality_note(meta("medium", 50.0, "Hopper-gravity-0.5", _target_medium_band)) is None
+    assert target_quality_note(meta("medium", 30.0, "Hopper-source")) is None
+    assert "outside ODRL's medium band [25.3, 41.3]" in target_quality_note(meta("medium", 41.4, "Hopper-source"))
+    assert target_quality_note(meta("medium", 50.0, "Hopper-gravity-0.5")) is None
     assert target_quality_note({"task": "Hopper-gravity-0.5", "quality": "random", "normalized_score": 0.5}) is None

@@ -113,21 +113,23 @@ class BehaviourConfig:
         data: evaluations score DATA_EVAL_EPISODES episodes of sampled actions there, normalized
         with the task's own reference returns, and stop at TARGET_MEDIUM_SCORE (+- the same
         tolerance as the source policies')."""
-        from odrl_envs.tasks import resolve_task_id
-
-        task = resolve_task_id(task)
-        fields = {"eval_actions": "stochastic", "eval_episodes": DATA_EVAL_EPISODES, "eval_every": DATA_EVAL_EVERY,
-                  "stop_score": TARGET_MEDIUM_SCORE, "band_low": TARGET_MEDIUM_SCORE - D4RL_MEDIUM_TOLERANCE,
-                  "band_high": TARGET_MEDIUM_SCORE + D4RL_MEDIUM_TOLERANCE, "world": task}
-        return cls(robot=task.split("-")[0], **{**fields, **overrides})
+        return cls._matching_target(task, "medium", **overrides)
 
     @classmethod
     def matching_target_expert(cls, task: str, **overrides) -> "BehaviourConfig":
         """As :meth:`matching_target_medium`, for ODRL's expert target quality: training stops at the
         first evaluation in [TARGET_EXPERT_SCORE, band top] (band: +- the same tolerance)."""
-        band = {"stop_score": TARGET_EXPERT_SCORE, "band_low": TARGET_EXPERT_SCORE - D4RL_MEDIUM_TOLERANCE,
-                "band_high": TARGET_EXPERT_SCORE + D4RL_MEDIUM_TOLERANCE}
-        return cls.matching_target_medium(task, **{**band, **overrides})
+        return cls._matching_target(task, "expert", **overrides)
+
+    @classmethod
+    def _matching_target(cls, task: str, quality: str, **overrides) -> "BehaviourConfig":
+        from odrl_envs.tasks import resolve_task_id
+
+        task = resolve_task_id(task)
+        low, high = target_quality_band(quality)
+        fields = {"eval_actions": "stochastic", "eval_episodes": DATA_EVAL_EPISODES, "eval_every": DATA_EVAL_EVERY,
+                  "stop_score": TARGET_QUALITY_SCORES[quality], "band_low": low, "band_high": high, "world": task}
+        return cls(robot=task.split("-")[0], **{**fields, **overrides})
 
     @property
     def target_quality(self) -> str | None:
@@ -160,6 +162,14 @@ TARGET_MEDIUM_SCORE = 100.0 / 3.0
 # ODRL's expert target data come from a policy near the task's expert reference return: normalized
 # 100, held to the same +- tolerance as the medium bands.
 TARGET_EXPERT_SCORE = 100.0
+TARGET_QUALITY_SCORES = {"medium": TARGET_MEDIUM_SCORE, "expert": TARGET_EXPERT_SCORE}
+
+
+def target_quality_band(quality: str) -> list[float]:
+    """[low, high]: the normalized scores of ODRL's `quality` ("medium" or "expert") target data,
+    its score +- the tolerance of the source policies."""
+    score = TARGET_QUALITY_SCORES[quality]
+    return [score - D4RL_MEDIUM_TOLERANCE, score + D4RL_MEDIUM_TOLERANCE]
 
 
 def config_from_json(stored: dict) -> BehaviourConfig:

@@ -389,22 +389,13 @@ def _quality(info: dict) -> str:
     return f"not medium (behaviour policy score {score})"
 
 
-def _target_medium_band(score: float | None) -> dict[str, Any]:
-    """ODRL's medium target quality as a band of the data's normalized score (a third of the way
-    from random to expert, +- the tolerance of the source policies), and whether the data lie in it."""
-    from odrl_envs.datasets.behaviour import D4RL_MEDIUM_TOLERANCE, TARGET_MEDIUM_SCORE
+def _target_band(quality: str, score: float | None) -> dict[str, Any]:
+    """ODRL's `quality` ("medium": a third of the way from random to expert; "expert": near the
+    expert return) as a band of the data's normalized score, and whether the data lie in it."""
+    from odrl_envs.datasets.behaviour import target_quality_band
 
-    band = [TARGET_MEDIUM_SCORE - D4RL_MEDIUM_TOLERANCE, TARGET_MEDIUM_SCORE + D4RL_MEDIUM_TOLERANCE]
-    return {"odrl_medium_band": band, "in_odrl_medium_band": score is not None and band[0] <= score <= band[1]}
-
-
-def _target_expert_band(score: float | None) -> dict[str, Any]:
-    """ODRL's expert target quality as a band of the data's normalized score (near the task's
-    expert reference return, +- the same tolerance), and whether the data lie in it."""
-    from odrl_envs.datasets.behaviour import D4RL_MEDIUM_TOLERANCE, TARGET_EXPERT_SCORE
-
-    band = [TARGET_EXPERT_SCORE - D4RL_MEDIUM_TOLERANCE, TARGET_EXPERT_SCORE + D4RL_MEDIUM_TOLERANCE]
-    return {"odrl_expert_band": band, "in_odrl_expert_band": score is not None and band[0] <= score <= band[1]}
+    band = target_quality_band(quality)
+    return {f"odrl_{quality}_band": band, f"in_odrl_{quality}_band": score is not None and band[0] <= score <= band[1]}
 
 
 def _policy_identity(info: dict, policy_dir: str) -> dict[str, Any]:
@@ -623,7 +614,7 @@ def collect_target(
             "finetune_steps": int(finetune_steps),
             "return_mean": returns_meta["return_mean"],
             "normalized_score": returns_meta["normalized_score"],
-            **(_target_expert_band if quality == "expert" else _target_medium_band)(returns_meta["normalized_score"]),
+            **_target_band("expert" if quality == "expert" else "medium", returns_meta["normalized_score"]),
         },
         "collect_wall_s": stats["wall_s"],
         "software": software_versions(),
