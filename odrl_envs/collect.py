@@ -133,15 +133,14 @@ def _target(args) -> int:
     if args.task.endswith("-source"):
         raise ValueError(f"--task {args.task} is a source world; target data need a target task such as "
                          "HalfCheetah-gravity-0.5 (source data: `collect source --robot ROBOT`)")
-    from odrl_envs.datasets.collection import DEFAULT_FINETUNE_STEPS, EXPERT_FINETUNE_STEPS
-
+    from odrl_envs.datasets.collection import default_finetune_steps
     from odrl_envs.datasets.store import default_target_policy
 
     target_policy = default_target_policy(args.task, args.quality, args.finetune_steps, args.policy_dir)
-    if target_policy is not None:  # the store's medium data of this task: its target-world policy as it is
+    if target_policy is not None:  # the store's data of this task and quality: its target-world policy as it is
         args.finetune_steps, args.policy_dir = 0, target_policy
     if args.finetune_steps is None:
-        args.finetune_steps = {"random": 0, "expert": EXPERT_FINETUNE_STEPS}.get(args.quality, DEFAULT_FINETUNE_STEPS)
+        args.finetune_steps = default_finetune_steps(args.quality)
     if args.quality == "random":
         args.finetune_steps = 0
     path = args.out or dataset_path(args.task, "target", args.transitions, args.seed,
@@ -206,7 +205,7 @@ def build_parser() -> argparse.ArgumentParser:
     pol.add_argument("--threads", type=_THREADS, default=1, help="torch CPU threads")
     pol.set_defaults(func=_policies)
 
-    from odrl_envs.datasets.collection import DEFAULT_FINETUNE_STEPS, DEFAULT_SOURCE_ENVS
+    from odrl_envs.datasets.collection import DEFAULT_FINETUNE_STEPS, DEFAULT_SOURCE_ENVS, EXPERT_FINETUNE_STEPS
 
     s = sub.add_parser("source", help="roll the medium policy out in {Robot}-source (stochastic actions)")
     s.add_argument("--robot", required=True, choices=["HalfCheetah", "Hopper", "Walker2d", "Ant"])
@@ -227,12 +226,13 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--task", required=True, help="target task id, e.g. HalfCheetah-gravity-0.5")
     t.add_argument("--transitions", type=_COUNT, default=5_000)
     t.add_argument("--quality", default="medium", choices=["random", "medium", "expert"],
-                   help="ODRL's target qualities: uniform actions, the medium policy, or a long fine-tuning")
+                   help="ODRL's target qualities: uniform actions, a medium policy, or an expert one (a long "
+                        "fine-tuning where no expert policy ships)")
     t.add_argument(
         "--finetune-steps", type=cli_int(0, 100_000_000), default=None,
-        help="SAC steps of the source policy in the target world before collecting (default for medium: the "
-             f"task's shipped target-world policy as it is where one ships, else {DEFAULT_FINETUNE_STEPS}; "
-             "300000 for expert; 0: the source policy as is)",
+        help="SAC steps of the source policy in the target world before collecting (default for medium and "
+             "expert: the task's shipped target-world policy of that quality as it is where one ships, else "
+             f"{DEFAULT_FINETUNE_STEPS} for medium and {EXPERT_FINETUNE_STEPS} for expert; 0: the source policy as is)",
     )
     t.add_argument("--seed", type=_SEED, default=0)
     t.add_argument("--n-envs", type=cli_int(1, 1024), default=None, help="vectorized envs (default: one per 1000 transitions, <= 8)")

@@ -312,3 +312,36 @@ def test_a_task_with_a_shipped_target_world_policy_gets_its_medium_data_from_it(
     os.replace(dataset_path(task, "target", 300, finetune_steps=0), dataset_path(task, "target", 300))
     with pytest.raises(DatasetError, match="behaviour_policy.env_id='Hopper-source'; expected 'Hopper-gravity-0.5'"):
         load(task, "target", n_transitions=300)
+
+
+def test_a_task_with_a_shipped_expert_policy_gets_its_expert_data_from_it(tmp_path, monkeypatch, capsys):
+    # Hopper-kinematic-footjnt-easy ships a target-world expert policy: the store's and the CLI's
+    # default expert data are its actions as it is, in a file of their own; a task without one keeps
+    # the 300,000-step fine-tune, and a fine-tuning asked for still means the source policy
+    monkeypatch.setenv("ODRL_DATA_DIR", str(tmp_path))
+    task = "Hopper-kinematic-footjnt-easy"
+    policy = B.shipped_target_policy(task, "expert")
+    assert policy == os.path.join(B.POLICY_DIR, "experts", task)
+    assert B.shipped_target_policy(task) is None and B.shipped_target_policy(task, "random") is None
+    assert B.shipped_target_policy("Hopper-gravity-0.5", "expert") is None
+    assert os.path.basename(dataset_path(task, "target", 300, quality="expert")) == f"{task}_expert_n300_target-policy_seed0.hdf5"
+    assert os.path.basename(dataset_path(task, "target", 300, finetune_steps=10, quality="expert")) == \
+        f"{task}_expert_n300_ft10_seed0.hdf5"
+    # each quality's default fine-tuning, as load() builds it
+    assert os.path.basename(dataset_path("Hopper-gravity-0.5", "target", 300, quality="expert")) == \
+        "Hopper-gravity-0.5_expert_n300_ft300000_seed0.hdf5"
+    assert os.path.basename(dataset_path("Hopper-gravity-0.5", "target", 300, quality="random")) == \
+        "Hopper-gravity-0.5_random_n300_ft0_seed0.hdf5"
+    ds = load(task, "target", n_transitions=300, quality="expert", progress=False)
+    meta = ds.metadata
+    assert meta["quality"] == "expert" and meta["finetune_steps"] == 0
+    assert meta["behaviour_policy"]["env_id"] == task
+    assert meta["behaviour_sha256"] == B.file_sha256(os.path.join(policy, B.WEIGHTS_FILE))
+    assert meta["quality_detail"]["odrl_expert_band"] == [92.0, 108.0]
+    # held to the band on its 30 episodes when it was made: no note on these 300 transitions
+    assert "expert band" not in capsys.readouterr().err
+    out = tmp_path / "cli.hdf5"
+    assert collect.main(["target", "--task", task, "--quality", "expert", "--transitions", "300", "--out", str(out)]) == 0
+    np.testing.assert_array_equal(read_dataset(str(out))["actions"], ds["actions"])
+    # the task's medium data stay the fine-tuned source policy's (no medium policy ships for it)
+    assert os.path.basename(dataset_path(task, "target", 300)) == f"{task}_n300_ft15000_seed0.hdf5"

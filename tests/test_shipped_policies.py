@@ -155,7 +155,12 @@ def test_policy_table_row_remeasures_the_recorded_mean_action_score():
     assert len(table) == 3 and table[2].startswith(f"| HalfCheetah | {info['timesteps']:,} | deterministic |")
 
 
-TARGET_POLICIES = sorted(os.listdir(os.path.join(B.POLICY_DIR, "targets")))
+def _shipped_tasks(quality: str) -> list[str]:
+    folder = os.path.join(B.POLICY_DIR, B.TARGET_POLICY_FOLDERS[quality])
+    return sorted(os.listdir(folder)) if os.path.isdir(folder) else []
+
+
+TARGET_POLICIES = [(quality, task) for quality in B.TARGET_POLICY_FOLDERS for task in _shipped_tasks(quality)]
 
 
 def test_target_world_policies_ship_for_the_tasks_whose_fine_tuned_data_miss_the_medium_band():
@@ -163,21 +168,26 @@ def test_target_world_policies_ship_for_the_tasks_whose_fine_tuned_data_miss_the
     # below the band [25.3, 41.3], HalfCheetah-gravity-2.0's 45.4 and HalfCheetah-gravity-0.5's 49.6
     # above it (2,000 steps from the source policy: 37.8; 120,000 from scratch: 39.6); the store's
     # other tasks keep the fine-tune
-    assert TARGET_POLICIES == ["HalfCheetah-friction-0.1", "HalfCheetah-gravity-0.5", "HalfCheetah-gravity-2.0",
-                               "Hopper-gravity-0.5"]
+    assert _shipped_tasks("medium") == ["HalfCheetah-friction-0.1", "HalfCheetah-gravity-0.5", "HalfCheetah-gravity-2.0",
+                                        "Hopper-gravity-0.5"]
+    # one expert: Hopper-kinematic-footjnt-easy, where the source policy's data score 80 (8,000
+    # transitions) and a short target-world SAC reaches the expert band
+    assert _shipped_tasks("expert") == ["Hopper-kinematic-footjnt-easy"]
 
 
-@pytest.mark.parametrize("task", TARGET_POLICIES)
-def test_shipped_target_world_policy_record_matches_weights_world_and_band(task):
-    path = B.shipped_target_policy(task)
-    assert path == os.path.join(B.POLICY_DIR, "targets", task)
+@pytest.mark.parametrize("quality, task", TARGET_POLICIES)
+def test_shipped_target_world_policy_record_matches_weights_world_and_band(quality, task):
+    path = B.shipped_target_policy(task, quality)
+    assert path == os.path.join(B.POLICY_DIR, B.TARGET_POLICY_FOLDERS[quality], task)
     with open(os.path.join(path, B.INFO_FILE), encoding="utf-8") as f:
         info = json.load(f)
     config = B.config_from_json(info["config"])
     assert info["env_id"] == config.world == task and info["sha256"] == B.file_sha256(os.path.join(path, B.WEIGHTS_FILE))
-    # the CLI's target-medium config (at its own evaluation interval and step cap, both CLI flags),
-    # trained from scratch or warm-started from the robot's shipped source policy
-    cli = B.BehaviourConfig.matching_target_medium(task, eval_every=config.eval_every, max_timesteps=config.max_timesteps)
+    assert config.target_quality == quality and [config.band_low, config.band_high] == B.target_quality_band(quality)
+    # the CLI's target config of that quality (at its own evaluation interval and step cap, both CLI
+    # flags), trained from scratch or warm-started from the robot's shipped source policy
+    matching = {"medium": B.BehaviourConfig.matching_target_medium, "expert": B.BehaviourConfig.matching_target_expert}
+    cli = matching[quality](task, eval_every=config.eval_every, max_timesteps=config.max_timesteps)
     if config.init_sha256 is None:
         assert config == cli and info.get("warm_start") is None
     else:
@@ -187,3 +197,18 @@ def test_shipped_target_world_policy_record_matches_weights_world_and_band(task)
     assert config.band_low <= info["eval_normalized_score"] <= config.band_high
     assert info["eval_normalized_score"] == pytest.approx(float(normalized_score(task, float(np.mean(info["eval_returns"])))))
     assert len(info["eval_returns"]) == config.eval_episodes == 30
+
+
+def test_every_shipped_policy_file_is_installed_with_the_package():
+    # setup.cfg's package_data globs (setuptools: `*` stays inside one folder) must take every file
+    # under policies/, or an installed copy lacks the policies the store collects with
+    import configparser
+    import glob
+
+    cfg = configparser.ConfigParser()
+    cfg.read(os.path.join(os.path.dirname(__file__), os.pardir, "setup.cfg"))
+    root = os.path.dirname(B.POLICY_DIR)
+    globbed = {os.path.relpath(f, root) for pattern in cfg["options.package_data"]["odrl_envs.datasets"].split(",")
+               for f in glob.glob(os.path.join(root, pattern.strip()))}
+    on_disk = {os.path.relpath(os.path.join(d, f), root) for d, _, files in os.walk(B.POLICY_DIR) for f in files}
+    assert on_disk and on_disk == globbed

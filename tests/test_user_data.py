@@ -129,8 +129,9 @@ def test_target_quality_note_names_what_the_data_miss_and_nothing_when_they_meet
     from odrl_envs.datasets.collection import _target_band
     from odrl_envs.datasets.store import target_quality_note
 
-    def meta(quality, score, world):
-        return {"task": "Hopper-gravity-0.5", "quality": quality, "behaviour_policy": {"env_id": world},
+    def meta(quality, score, world, policy_score=40.0):
+        return {"task": "Hopper-gravity-0.5", "quality": quality,
+                "behaviour_policy": {"env_id": world, "eval_normalized_score": policy_score},
                 "quality_detail": {"finetune_steps": 300_000, "normalized_score": score, **_target_band(quality, score)}}
 
     for score in (92.0, 100.0, 108.0):
@@ -139,6 +140,10 @@ def test_target_quality_note_names_what_the_data_miss_and_nothing_when_they_meet
         note = target_quality_note(meta("expert", score, "Hopper-source"))
         assert note.startswith(f"these expert data of Hopper-gravity-0.5 score {score:.1f} (after 300,000 SAC steps")
         assert "outside ODRL's expert band [92.0, 108.0]" in note
+    # an expert policy trained there (held to the band on its 30 episodes) is not judged by a few
+    # episodes of its data; a target-world policy recorded outside the band is
+    assert target_quality_note(meta("expert", 85.0, "Hopper-gravity-0.5", policy_score=96.2)) is None
+    assert "outside ODRL's expert band" in target_quality_note(meta("expert", 85.0, "Hopper-gravity-0.5", policy_score=36.0))
     # medium: a fine-tuned source policy is told when its data leave [25.3, 41.3]; a policy trained
     # in the target world (held to the band when it was made) and random data are not
     assert target_quality_note(meta("medium", 30.0, "Hopper-source")) is None

@@ -486,15 +486,23 @@ def default_export_dir(config: BehaviourConfig) -> str:
     policy, `policies/targets/{task}` for a target-world medium one, `policies/experts/{task}` for
     an expert one."""
     if config.world is not None:
-        return os.path.join(POLICY_DIR, "targets" if config.target_quality == "medium" else "experts", config.world)
+        return os.path.join(POLICY_DIR, TARGET_POLICY_FOLDERS[config.target_quality], config.world)
     return os.path.join(POLICY_DIR, config.robot)
 
 
-def shipped_target_policy(task: str) -> str | None:
-    """The directory of `task`'s shipped target-world medium policy (`policies/targets/{task}`),
-    or None where none ships. One ships for a task whose fine-tuned source policy misses ODRL's
-    medium band there; the data store collects that task's medium target data with it."""
-    path = os.path.join(POLICY_DIR, "targets", task)
+# where the package keeps its target-world policies of each ODRL quality
+TARGET_POLICY_FOLDERS = {"medium": "targets", "expert": "experts"}
+
+
+def shipped_target_policy(task: str, quality: str = "medium") -> str | None:
+    """The directory of `task`'s shipped target-world policy of ODRL's `quality` (medium:
+    `policies/targets/{task}`, expert: `policies/experts/{task}`), or None where none ships (and
+    for random data, which no policy collects). A medium one ships for a task whose fine-tuned
+    source policy misses ODRL's medium band there, an expert one where a target-world SAC reached
+    the expert band; the data store collects that task's data of that quality with it."""
+    if quality not in TARGET_POLICY_FOLDERS:
+        return None
+    path = os.path.join(POLICY_DIR, TARGET_POLICY_FOLDERS[quality], task)
     return path if os.path.exists(os.path.join(path, WEIGHTS_FILE)) else None
 
 

@@ -42,10 +42,18 @@ from odrl_envs.envs import MAX_EPISODE_STEPS, ROBOTS
 DEFAULT_FINETUNE_STEPS = 15_000
 # ODRL's target qualities (its --tartype): random = uniform actions; medium = a policy at about a
 # third of the target's expert return (the source's medium policy, fine-tuned briefly there);
-# expert = a policy trained in the target world toward its expert return (here: the medium policy
-# fine-tuned for a long budget, whose achieved score the metadata records).
+# expert = a policy trained in the target world toward its expert return (the task's shipped expert
+# policy where one ships, else the medium policy fine-tuned for a long budget, whose achieved score
+# the metadata records).
 TARGET_QUALITIES = ("random", "medium", "expert")
 EXPERT_FINETUNE_STEPS = 300_000
+
+
+def default_finetune_steps(quality: str) -> int:
+    """SAC steps of the source policy in the target world before collecting `quality` data when the
+    request names none (random data have no policy)."""
+    return {"random": 0, "expert": EXPERT_FINETUNE_STEPS}.get(quality, DEFAULT_FINETUNE_STEPS)
+
 DEFAULT_FINETUNE_WARMUP = 2_000
 DEFAULT_SOURCE_ENVS = 16
 MAX_TARGET_ENVS = 8
@@ -563,8 +571,9 @@ def collect_target(
     ``finetune_steps`` steps (``0``: as it is), rolled out with stochastic actions there.
     ``quality`` (ODRL's target qualities, :data:`TARGET_QUALITIES`): "medium" as just said;
     "random": uniform random actions, no policy; "expert": the same fine-tuning with the budget
-    ``finetune_steps`` meant to be long (the CLI's default :data:`EXPERT_FINETUNE_STEPS`); the
-    achieved score is in the metadata.
+    ``finetune_steps`` meant to be long (:data:`EXPERT_FINETUNE_STEPS` where the task ships no
+    expert policy), or ``policy_dir`` a target-world expert policy and 0 steps (what the store and
+    the CLI do where one ships); the achieved score is in the metadata.
 
     ``n_envs`` defaults to one env per 1,000 transitions (at most 8), so a 5,000-transition set
     holds whole episodes as ODRL's does. ``workers`` as in :func:`collect_source`.

@@ -7,11 +7,14 @@ Files live in the data directory: ``$ODRL_DATA_DIR`` if set, else the user cache
     {data_dir}/target/{Task}_n{N}_ft{F}_seed{S}.hdf5             (the source policy fine-tuned F steps)
     {data_dir}/target/{Task}_n{N}_target-policy_seed{S}.hdf5     (the task's shipped target-world policy)
 
+Target qualities other than medium add their name after the task (``{Task}_expert_n{N}_...``).
 A task's default medium target data come from its shipped target-world medium policy where one
 ships (:func:`~odrl_envs.datasets.behaviour.shipped_target_policy`: tasks where the fine-tuned
 source policy misses ODRL's medium band), else from the source policy fine-tuned
-``DEFAULT_FINETUNE_STEPS`` there; an explicit ``finetune_steps`` or ``policy_dir`` always means
-the (given or shipped) source policy fine-tuned that long.
+``DEFAULT_FINETUNE_STEPS`` there; its default expert data likewise from its shipped expert policy
+where one ships, else from the source policy fine-tuned ``EXPERT_FINETUNE_STEPS``. An explicit
+``finetune_steps`` or ``policy_dir`` always means the (given or shipped) source policy fine-tuned
+that long.
 
 The name encodes every setting that changes the data, so different settings never share a file.
 A file that exists but is truncated, corrupt, invalid or made with other settings is reported
@@ -75,7 +78,7 @@ def dataset_path(
     For ``kind="source"`` any task of a robot maps to that robot's source data. A target quality
     other than medium adds its name (medium files keep the names they always had).
     """
-    from odrl_envs.datasets.collection import DEFAULT_FINETUNE_STEPS
+    from odrl_envs.datasets.collection import default_finetune_steps
 
     name = _canonical(task, kind)
     root = root or data_dir()
@@ -83,22 +86,22 @@ def dataset_path(
         n = DEFAULT_SOURCE_TRANSITIONS if n_transitions is None else int(n_transitions)
         return os.path.join(root, "source", f"{name}_n{n}_seed{int(seed)}.hdf5")
     n = DEFAULT_TARGET_TRANSITIONS if n_transitions is None else int(n_transitions)
-    if default_target_policy(name, quality, finetune_steps) is not None:
-        return os.path.join(root, "target", f"{name}_n{n}_target-policy_seed{int(seed)}.hdf5")
-    ft = DEFAULT_FINETUNE_STEPS if finetune_steps is None else int(finetune_steps)
     q = "" if quality == "medium" else f"_{quality}"
+    if default_target_policy(name, quality, finetune_steps) is not None:
+        return os.path.join(root, "target", f"{name}{q}_n{n}_target-policy_seed{int(seed)}.hdf5")
+    ft = default_finetune_steps(quality) if finetune_steps is None or quality == "random" else int(finetune_steps)
     return os.path.join(root, "target", f"{name}{q}_n{n}_ft{ft}_seed{int(seed)}.hdf5")
 
 
 def default_target_policy(task: str, quality: str = "medium", finetune_steps: int | None = None,
                           policy_dir: str | None = None) -> str | None:
-    """The shipped target-world policy that collects ``task``'s medium target data when the
-    request leaves the policy and the fine-tuning to the store, else None."""
-    if quality != "medium" or finetune_steps is not None or policy_dir is not None:
+    """The shipped target-world policy that collects ``task``'s target data of ``quality`` (medium
+    or expert) when the request leaves the policy and the fine-tuning to the store, else None."""
+    if finetune_steps is not None or policy_dir is not None:
         return None
     from odrl_envs.datasets.behaviour import shipped_target_policy
 
-    return shipped_target_policy(task)
+    return shipped_target_policy(task, quality)
 
 
 def _expected(kind: str, task: str, n: int, seed: int, ft: int | None, quality: str = "medium",
@@ -145,15 +148,14 @@ def load(
       ``FileNotFoundError`` with the command that builds it.
 
     ``kind="source"``: ``{Robot}-source`` data of ``task``'s robot (default 1,000,000
-    transitions). ``kind="target"``: ``task``'s target data (default 5,000 transitions; medium:
-    the task's shipped target-world policy as it is where one ships, else ``finetune_steps``
-    default :data:`~odrl_envs.datasets.collection.DEFAULT_FINETUNE_STEPS`).
+    transitions). ``kind="target"``: ``task``'s target data of ``quality`` (default 5,000
+    transitions; medium and expert: the task's shipped target-world policy of that quality as it is
+    where one ships, else the source policy fine-tuned ``finetune_steps``, default
+    :func:`~odrl_envs.datasets.collection.default_finetune_steps`).
     Env counts are the collectors' defaults, so a stored file is a function of its name's settings.
     Raises :class:`DatasetError` for a stored file that is corrupt or was made with other
     settings; such a file is left in place for the user to inspect or delete.
     """
-    from odrl_envs.datasets.collection import DEFAULT_FINETUNE_STEPS
-
     name = _canonical(task, kind)
     if path is not None and os.fspath(path).startswith("minari://"):
         from odrl_envs.datasets.minari_io import from_minari
@@ -165,13 +167,13 @@ def load(
         return read_any(os.fspath(path), task=name)
 
     n = int(n_transitions if n_transitions is not None else (DEFAULT_SOURCE_TRANSITIONS if kind == "source" else DEFAULT_TARGET_TRANSITIONS))
-    from odrl_envs.datasets.collection import EXPERT_FINETUNE_STEPS, TARGET_QUALITIES
+    from odrl_envs.datasets.collection import TARGET_QUALITIES, default_finetune_steps
 
     if quality not in TARGET_QUALITIES:
         raise ValueError(f"target quality {quality!r} unknown; expected one of {', '.join(TARGET_QUALITIES)}")
     quality = quality if kind == "target" else "medium"
-    default_ft = {"random": 0, "expert": EXPERT_FINETUNE_STEPS}.get(quality, DEFAULT_FINETUNE_STEPS)
-    ft = int(default_ft if finetune_steps is None or quality == "random" else finetune_steps) if kind == "target" else None
+    ft = int(default_finetune_steps(quality) if finetune_steps is None or quality == "random" else finetune_steps) \
+        if kind == "target" else None
     target_policy = default_target_policy(name, quality, finetune_steps, policy_dir) if kind == "target" else None
     if target_policy is not None:  # collected by it as it is
         ft, policy_dir = 0, target_policy
@@ -252,14 +254,17 @@ def _build(name: str, kind: str, n: int, seed: int, ft: int | None, file: str, p
 
 def target_quality_note(meta: dict) -> str | None:
     """What to tell the user when target data miss the quality they were asked for (None: they meet
-    it), with the way out. A target-world policy was held to the medium band on 30 episodes when it
-    was made; fine-tuned or expert data only have these episodes."""
-    from odrl_envs.datasets.behaviour import POLICY_DIR
+    it), with the way out. A target-world policy was held to its band on 30 episodes when it was
+    made, so its data are not judged by their few episodes; fine-tuned data only have these."""
+    from odrl_envs.datasets.behaviour import POLICY_DIR, target_quality_band
     from odrl_envs.datasets.collection import robot_of
 
     task, detail, quality = meta["task"], meta.get("quality_detail", {}), meta.get("quality")
     if quality == "expert":
-        if detail.get("in_odrl_expert_band", True):
+        policy = meta.get("behaviour_policy", {})
+        low, high = target_quality_band("expert")
+        held = policy.get("env_id") == task and low <= (policy.get("eval_normalized_score") or -1e9) <= high
+        if held or detail.get("in_odrl_expert_band", True):
             return None
         low, high = detail["odrl_expert_band"]
         return (f"these expert data of {task} score {detail['normalized_score']:.1f} (after {detail['finetune_steps']:,} "
