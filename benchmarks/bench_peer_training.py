@@ -125,17 +125,20 @@ def peer_decision_ms(peer, robot: str, n_envs: int, reps: int, candidates: int =
     return timed(decide, reps, warmup=2)
 
 
-def our_steps(robot: str, batch: int, dtype: str, reps: int) -> tuple[float, float]:
+def our_steps(robot: str, batch: int, dtype: str, reps: int, width: int | None = None) -> tuple[float, float]:
+    """Median ms of one prior and one return-energy training step at the cpu preset's widths
+    (``width``: another ``base_channels`` for both)."""
+    import dataclasses
+
     od, ad = DIMS[robot]
     cfg = make_config("cpu", robot)
-    pc = cfg.prior
+    pc = cfg.prior if width is None else dataclasses.replace(cfg.prior, base_channels=width)
     torch.manual_seed(0)
     prior = TrajectoryPrior(pc, od, ad, GaussianNormalizer(torch.zeros(od), torch.ones(od)))
     ema = TrajectoryPrior(pc, od, ad, prior.normalizer)
     ema.load_state_dict(prior.state_dict())
     opt = torch.optim.AdamW(prior.parameters(), lr=pc.lr, weight_decay=pc.weight_decay, betas=pc.betas)
     # the return energy at the prior's widths (the paper's half U-Net; the cpu preset halves it)
-    import dataclasses
     es = EnergySet(dataclasses.replace(cfg.energy, return_base_channels=None), prior)
     es._sched = prior.schedule()
     ropt = torch.optim.Adam(es.ret.parameters(), lr=1e-3, fused=True)
