@@ -47,18 +47,17 @@ DEFAULT_FINETUNE_STEPS = 15_000
 # the metadata records).
 TARGET_QUALITIES = ("random", "medium", "expert")
 EXPERT_FINETUNE_STEPS = 300_000
+DEFAULT_FINETUNE_WARMUP = 2_000
+DEFAULT_SOURCE_ENVS = 16
+MAX_TARGET_ENVS = 8
+# Below this many transitions one process collects (a worker's start-up would not pay off).
+PARALLEL_MIN_TRANSITIONS = 20_000
 
 
 def default_finetune_steps(quality: str) -> int:
     """SAC steps of the source policy in the target world before collecting `quality` data when the
     request names none (random data have no policy)."""
     return {"random": 0, "expert": EXPERT_FINETUNE_STEPS}.get(quality, DEFAULT_FINETUNE_STEPS)
-
-DEFAULT_FINETUNE_WARMUP = 2_000
-DEFAULT_SOURCE_ENVS = 16
-MAX_TARGET_ENVS = 8
-# Below this many transitions one process collects (a worker's start-up would not pay off).
-PARALLEL_MIN_TRANSITIONS = 20_000
 
 
 def robot_of(task: str) -> str:

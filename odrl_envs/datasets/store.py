@@ -263,7 +263,8 @@ def target_quality_note(meta: dict) -> str | None:
     if quality == "expert":
         policy = meta.get("behaviour_policy", {})
         low, high = target_quality_band("expert")
-        held = policy.get("env_id") == task and low <= (policy.get("eval_normalized_score") or -1e9) <= high
+        held_score = policy.get("eval_normalized_score") if policy.get("env_id") == task else None
+        held = held_score is not None and low <= held_score <= high
         if held or detail.get("in_odrl_expert_band", True):
             return None
         low, high = detail["odrl_expert_band"]
