@@ -140,6 +140,9 @@ def test_target_quality_note_names_what_the_data_miss_and_nothing_when_they_meet
         note = target_quality_note(meta("expert", score, "Hopper-source"))
         assert note.startswith(f"these expert data of Hopper-gravity-0.5 score {score:.1f} (after 300,000 SAC steps")
         assert "outside ODRL's expert band [92.0, 108.0]" in note
+        # the store's default expert data come from the policy that command ships: no flags needed
+        assert note.endswith("then `python -m odrl_envs.collect target --task Hopper-gravity-0.5 --quality expert` "
+                             "collects with it")
     # an expert policy trained there (held to the band on its 30 episodes) is not judged by a few
     # episodes of its data; a target-world policy recorded outside the band is
     assert target_quality_note(meta("expert", 85.0, "Hopper-gravity-0.5", policy_score=96.2)) is None

@@ -271,9 +271,8 @@ def target_quality_note(meta: dict) -> str | None:
         return (f"these expert data of {task} score {detail['normalized_score']:.1f} (after {detail['finetune_steps']:,} "
                 f"SAC steps there), outside ODRL's expert band [{low:.1f}, {high:.1f}]; a policy trained there to it "
                 f"(resumable, selected by its data): `python -m odrl_envs.collect behaviour --task {task} --select "
-                f"expert --init-from {os.path.join(POLICY_DIR, robot_of(task))}`, then `python -m odrl_envs.collect "
-                f"target --task {task} --quality expert --policy-dir {os.path.join(POLICY_DIR, 'experts', task)} "
-                f"--finetune-steps 0`")
+                f"expert --init-from {os.path.join(POLICY_DIR, robot_of(task))}` (it ships to policies/experts/{task}), "
+                f"then `python -m odrl_envs.collect target --task {task} --quality expert` collects with it")
     fine_tuned = "odrl_medium_band" in detail and meta["behaviour_policy"]["env_id"] != task
     if fine_tuned and not detail["in_odrl_medium_band"]:
         low, high = detail["odrl_medium_band"]
