@@ -18,20 +18,22 @@ import contextlib
 import os
 import sys
 
+from cedge_agent.experiments.pipeline import agent_stage_of, check_agent_fits, check_device, load_agent
+from cedge_agent.experiments.report import build_report
+from cedge_agent.experiments.runs import absolute_outputs, exclusive_run, read_record
+from cedge_agent.runtime.memory import keep_freed_memory
+from cedge_agent.validation import cli_int
+from odrl_envs.evaluation import check_replaces_only_a_rerun, evaluate, evaluation_identity
+from odrl_envs.tasks import resolve_task_id
+
 
 def _evaluate(args) -> int:
     import torch
 
-    from cedge_agent.pipeline import agent_stage_of, check_agent_fits, check_device, load_agent
-    from cedge_agent.runs import absolute_outputs, exclusive_run, read_record
-    from odrl_envs.tasks import resolve_task_id
-
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)  # trained weights hold denormal floats (weight decay); on CPU they cost ~2-10x per matmul
-    from cedge_agent.memory import keep_freed_memory
 
-    keep_freed_memory()  # freed tensors' memory is reused, not faulted in again (cedge_agent.memory)
-    from odrl_envs.evaluation import check_replaces_only_a_rerun, evaluate
+    keep_freed_memory()  # freed tensors' memory is reused, not faulted in again (cedge_agent.runtime.memory)
 
     device = check_device(args.device)
     run_dir = None
@@ -88,8 +90,6 @@ def _evaluate(args) -> int:
 
 
 def _evaluation_of(args, task: str) -> dict:
-    from odrl_envs.evaluation import evaluation_identity
-
     return evaluation_identity(task, args.seeds, args.episodes, not args.stochastic, args.max_episode_steps)
 
 
@@ -101,8 +101,6 @@ def _results_dir_name(args, other_task: str | None) -> str:
 
 
 def _report(args) -> int:
-    from cedge_agent.report import build_report
-
     md, png = build_report(args.runs_dir, args.out)
     print(open(md, encoding="utf-8").read())
     print(f"wrote {md} and {png}")
@@ -118,8 +116,6 @@ def main(argv=None) -> int:
         args = p.parse_args(argv[1:])
         handler = _report
     else:
-        from cedge_agent.validation import cli_int
-
         p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
                                     formatter_class=argparse.RawDescriptionHelpFormatter)
         p.add_argument("--run", default=None, help="a run directory made by train.py")

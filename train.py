@@ -17,11 +17,18 @@ import os
 import sys
 import time
 
+from cedge_agent.experiments.configs import DATA_CHOICES, GUIDANCE_CHOICES, METHODS
+from cedge_agent.experiments.grid import DIE_WITH_PARENT, GridRun, expand_tasks, run_grid
+from cedge_agent.experiments.pipeline import UNTIL_CHOICES, Pipeline, check_device
+from cedge_agent.experiments.presets import PRESETS, RunSpec, resolve_config, run_label
+from cedge_agent.experiments.runs import absolute_outputs, read_record
+from cedge_agent.runtime.memory import keep_freed_memory
+from cedge_agent.validation import cli_int
+from odrl_envs.datasets.collection import die_with_parent
+from odrl_envs.tasks import resolve_task_id
+
 
 def build_parser() -> argparse.ArgumentParser:
-    from cedge_agent.pipeline import DATA_CHOICES, GUIDANCE_CHOICES, METHODS, PRESETS, UNTIL_CHOICES
-    from cedge_agent.validation import cli_int
-
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", default=None, help="target world id, e.g. HalfCheetah-gravity-0.5 (ODRL spellings work)")
@@ -64,8 +71,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def resolve_run(args, task: str, method: str, seed: int):
     """(spec, validated config, run directory) of one run of these arguments."""
-    from cedge_agent.pipeline import RunSpec, resolve_config, run_label
-    from odrl_envs.tasks import resolve_task_id
 
     spec = RunSpec(task=resolve_task_id(task), method=method, data=args.data, guidance=args.guidance,
                    preset=args.preset, seed=seed)
@@ -80,8 +85,6 @@ def resolve_run(args, task: str, method: str, seed: int):
 
 
 def run_one(args, method: str, until: str | None = None) -> dict:
-    from cedge_agent.pipeline import Pipeline
-
     spec, config, run_dir = resolve_run(args, args.task, method, args.seed)
     if args.print_config:
         print(json.dumps(config.to_dict(), indent=1))
@@ -128,7 +131,6 @@ def run_quickstart(args) -> list[dict]:
         with open(log_path) as f:
             tail = f.read()[-2000:]
         raise OSError(f"cedge-policy failed (exit code {rc}); its output is in {log_path}, ending:\n{tail}")
-    from cedge_agent.runs import read_record
 
     return [planner, {**read_record(policy_dir), "run_dir": os.path.abspath(policy_dir)}]
 
@@ -163,13 +165,11 @@ def _absolute_path_override(override: str) -> str:
 
 def run_grid_cli(args) -> int:
     """--tasks / --methods / --seeds: every combination; more than one run goes to Ray."""
-    from cedge_agent.grid import GridRun, expand_tasks, run_grid
 
     if args.quickstart or args.print_config or args.run_dir:
         flag = "--quickstart" if args.quickstart else "--print-config" if args.print_config else "--run-dir"
         print(f"train.py: error: {flag} names one run; a grid puts each run under --runs-root", file=sys.stderr)
         return 2
-    from cedge_agent.pipeline import check_device
 
     if not args.address:  # a local grid on a machine without the GPU stops here, not in every task
         check_device(args.device)
@@ -198,10 +198,7 @@ def run_grid_cli(args) -> int:
 
 
 def main(argv=None) -> int:
-    from cedge_agent.grid import DIE_WITH_PARENT
-
     if os.environ.get(DIE_WITH_PARENT, "").isdigit():  # a task of a grid: end with the Ray worker that ran it
-        from odrl_envs.datasets.collection import die_with_parent
 
         die_with_parent(int(os.environ.pop(DIE_WITH_PARENT)))
     args = build_parser().parse_args(argv)
@@ -211,9 +208,8 @@ def main(argv=None) -> int:
         args.threads = args.threads or 1
         torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)  # weight decay leaves many weights denormal; on CPU they cost ~10x per matmul
-    from cedge_agent.memory import keep_freed_memory
 
-    keep_freed_memory()  # freed tensors' memory is reused, not faulted in again (cedge_agent.memory)
+    keep_freed_memory()  # freed tensors' memory is reused, not faulted in again (cedge_agent.runtime.memory)
     if args.tasks or args.methods or args.seeds:
         try:
             code = run_grid_cli(args)
@@ -253,8 +249,6 @@ def main(argv=None) -> int:
         stages = rec["stages"]
         ev = stages.get("evaluate", {}).get("outputs")
         if ev:
-            from cedge_agent.runs import absolute_outputs
-
             ev = absolute_outputs(rec["run_dir"], ev)
         score = f"normalized score {ev['mean_score']:.1f} (return {ev['mean_return']:.1f})" if ev else "not evaluated"
         walls = ", ".join(f"{k} {'reused' if v.get('reused') else format(v.get('wall_time_s', 0), '.0f') + ' s'}"

@@ -19,12 +19,12 @@ import time
 import numpy as np
 import torch
 
-from cedge_agent.baselines.bosa import BOSA, BOSAConfig
-from cedge_agent.baselines.mobody import MOBODY, MOBODYConfig
-from cedge_agent.baselines.td3bc import TD3BC, TD3BCConfig
-from cedge_agent.energies import DomainEnergy
-from cedge_agent.iql import IQL, IQLConfig
-from cedge_agent.offline_rl import MixedSampler
+from cedge_agent.learners.bosa import BOSA, BOSAConfig
+from cedge_agent.learners.iql import IQL, IQLConfig
+from cedge_agent.learners.mobody import MOBODY, MOBODYConfig
+from cedge_agent.learners.offline_rl import MixedSampler
+from cedge_agent.learners.td3bc import TD3BC, TD3BCConfig
+from cedge_agent.models.energies import DomainEnergy
 
 OBS, ACT = 17, 6  # HalfCheetah
 

@@ -21,15 +21,16 @@ import torch
 
 import odrl_envs  # noqa: F401
 from odrl_envs.datasets import behaviour as B
+from odrl_envs.datasets import shipped as S
 from odrl_envs.datasets.collection import DEFAULT_FINETUNE_STEPS, BatchedActor, finetune, rollout
 
 
 def policy_for(robot: str):
-    if os.path.exists(os.path.join(B.POLICY_DIR, robot, B.WEIGHTS_FILE)):
-        model, _ = B.load_behaviour_policy(robot)
+    if os.path.exists(os.path.join(S.POLICY_DIR, robot, S.WEIGHTS_FILE)):
+        model, _ = S.load_behaviour_policy(robot)
         return model, "shipped medium policy"
-    config = B.BehaviourConfig(robot=robot, buffer_size=1_000)
-    return B._build_sac(config, gymnasium.make(B.source_env_id(robot))), "freshly initialised SAC"
+    config = S.BehaviourConfig(robot=robot, buffer_size=1_000)
+    return S.build_sac(config, gymnasium.make(S.source_env_id(robot))), "freshly initialised SAC"
 
 
 def _env_only_rate(robot: str, n_envs: int, n: int) -> float:

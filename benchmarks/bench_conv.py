@@ -19,7 +19,7 @@ import sys
 
 import torch
 
-from cedge_agent.nets import TemporalConv, conv_path
+from cedge_agent.models.nets import TemporalConv, conv_path
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from bench_energies import ms  # noqa: E402  (the benchmarks' timing helper: 3 warm-ups, mean of reps)

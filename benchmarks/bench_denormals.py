@@ -19,9 +19,9 @@ import time
 import torch
 
 from cedge_agent.config import GuidanceConfig
-from cedge_agent.diffusion import TrajectoryPrior
-from cedge_agent.energies import EnergySet, return_loss
-from cedge_agent.sampler import GuidedSampler
+from cedge_agent.models.diffusion import TrajectoryPrior
+from cedge_agent.models.energies import EnergySet, return_loss
+from cedge_agent.sampling.sampler import GuidedSampler
 
 TINY = torch.finfo(torch.float32).tiny
 

@@ -29,12 +29,12 @@ import time
 import numpy as np
 import torch
 
-from cedge_agent.config import make_config
-from cedge_agent.data import GaussianNormalizer, SegmentDataset
-from cedge_agent.diffusion import TrajectoryPrior
-from cedge_agent.energies import EnergySet, train_energies, validation_losses
-from cedge_agent.memory import keep_freed_memory
-from cedge_agent.pipeline import apply_overrides, preset_config
+from cedge_agent.experiments.configs import apply_overrides
+from cedge_agent.experiments.presets import make_config, preset_config
+from cedge_agent.models.data import GaussianNormalizer, SegmentDataset
+from cedge_agent.models.diffusion import TrajectoryPrior
+from cedge_agent.models.energies import EnergySet, train_energies, validation_losses
+from cedge_agent.runtime.memory import keep_freed_memory
 
 DIMS = {"HalfCheetah": (17, 6), "Walker2d": (17, 6), "Hopper": (11, 3)}
 
@@ -168,7 +168,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)
-    keep_freed_memory()  # as train.py and evaluate.py run (cedge_agent.memory)
+    keep_freed_memory()  # as train.py and evaluate.py run (cedge_agent.runtime.memory)
     if args.validate:
         validate(args)
         return

@@ -18,11 +18,11 @@ import time
 import numpy as np
 import torch
 
-from cedge_agent.config import make_config
-from cedge_agent.data import GaussianNormalizer
-from cedge_agent.diffusion import TrajectoryPrior
-from cedge_agent.energies import EnergySet
-from cedge_agent.synthetic import sampler_fns
+from cedge_agent.experiments.presets import make_config
+from cedge_agent.models.data import GaussianNormalizer
+from cedge_agent.models.diffusion import TrajectoryPrior
+from cedge_agent.models.energies import EnergySet
+from cedge_agent.sampling.synthetic import sampler_fns
 
 DIMS = {"HalfCheetah": (17, 6), "Walker2d": (17, 6)}
 

@@ -18,8 +18,8 @@ import time
 import numpy as np
 import torch
 
-from cedge_agent.iql import IQL, IQLConfig
-from cedge_agent.offline_rl import MixedSampler
+from cedge_agent.learners.iql import IQL, IQLConfig
+from cedge_agent.learners.offline_rl import MixedSampler
 
 OBS, ACT = 17, 6  # HalfCheetah
 
@@ -87,7 +87,7 @@ def rollout_data(n: int, seed: int = 0) -> dict[str, np.ndarray]:
 
 def bf16_fidelity(steps: int) -> dict[str, float]:
     """Same init, same batches: how far bfloat16 training drifts from float32 after `steps`."""
-    from cedge_agent.offline_rl import fit_normalizer
+    from cedge_agent.learners.offline_rl import fit_normalizer
 
     torch.set_num_threads(1)
     data = rollout_data(20_000)

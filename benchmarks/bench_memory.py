@@ -23,13 +23,13 @@ import time
 import numpy as np
 import torch
 
-from cedge_agent.memory import keep_freed_memory
+from cedge_agent.runtime.memory import keep_freed_memory
 
 TOUCH = r"""
 import sys, time
 import numpy as np
 if sys.argv[1] == "kept":
-    from cedge_agent.memory import keep_freed_memory
+    from cedge_agent.runtime.memory import keep_freed_memory
     keep_freed_memory()
 n = 512 * 2**20 // 8
 a = np.ones(n); del a

@@ -31,12 +31,12 @@ import types
 
 import torch
 
-from cedge_agent.config import make_config
-from cedge_agent.data import GaussianNormalizer
-from cedge_agent.diffusion import TrajectoryPrior, _ema_update, prior_loss
-from cedge_agent.energies import EnergySet, return_loss
-from cedge_agent.memory import keep_freed_memory
-from cedge_agent.precision import native_bfloat16, preset_dtype
+from cedge_agent.experiments.presets import make_config
+from cedge_agent.models.data import GaussianNormalizer
+from cedge_agent.models.diffusion import TrajectoryPrior, ema_update, prior_loss
+from cedge_agent.models.energies import EnergySet, return_loss
+from cedge_agent.runtime.memory import keep_freed_memory
+from cedge_agent.runtime.precision import native_bfloat16, preset_dtype
 
 DIMS = {"HalfCheetah": (17, 6), "Walker2d": (17, 6), "Hopper": (11, 3)}
 TARGET_RATIO = 0.5
@@ -153,7 +153,7 @@ def our_steps(robot: str, batch: int, dtype: str, reps: int, width: int | None =
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        _ema_update(ema, prior, pc.ema_decay, step_no[0])
+        ema_update(ema, prior, pc.ema_decay, step_no[0])
         step_no[0] += 1
 
     def return_step():
@@ -175,7 +175,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)
-    keep_freed_memory()  # as train.py and evaluate.py run (cedge_agent.memory)
+    keep_freed_memory()  # as train.py and evaluate.py run (cedge_agent.runtime.memory)
     peer = import_peer(args.peer)
     print(f"threads={args.threads}, load average {os.getloadavg()[0]:.2f}, native bfloat16: "
           f"{native_bfloat16('cpu')}; median of {args.reps} steps; "

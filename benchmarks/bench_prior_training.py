@@ -6,7 +6,7 @@ training run of a given length from it.
     python benchmarks/bench_prior_training.py --widths 32 64 --steps 5000 15000 30000
 
 The step is ``train_prior``'s (loss, AdamW, EMA), on random segments of the robot's horizon, median
-of ``--reps``. bfloat16 is timed only where it is native (``cedge_agent.precision``): emulated, it
+of ``--reps``. bfloat16 is timed only where it is native (``cedge_agent.runtime.precision``): emulated, it
 is 10-20x slower and no preset uses it. Printed per case: ms per step, segments per second, and the
 hours that each ``--steps`` budget takes at that rate (the model-error probes of a real run, a few
 seconds every 500 steps, are not included).
@@ -18,11 +18,11 @@ import argparse
 import os
 
 import torch
-
 from bench_peer_training import DIMS, our_steps
-from cedge_agent.config import make_config
-from cedge_agent.memory import keep_freed_memory
-from cedge_agent.precision import native_bfloat16
+
+from cedge_agent.experiments.presets import make_config
+from cedge_agent.runtime.memory import keep_freed_memory
+from cedge_agent.runtime.precision import native_bfloat16
 
 
 def main() -> None:
@@ -35,7 +35,7 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=15)
     args = ap.parse_args()
     torch.set_flush_denormal(True)
-    keep_freed_memory()  # as train.py runs (cedge_agent.memory)
+    keep_freed_memory()  # as train.py runs (cedge_agent.runtime.memory)
     batch = make_config("cpu", args.robot).prior.batch_size
     dtypes = ["float32", "bfloat16"] if native_bfloat16("cpu") else ["float32"]
     print(f"{args.robot}, batch {batch} (the cpu preset's), load average {os.getloadavg()[0]:.2f}, native "

@@ -39,12 +39,13 @@ from torch.profiler import ProfilerActivity, profile
 from torch.utils.flop_counter import FlopCounterMode
 
 from cedge_agent import CEDGEPlanner
-from cedge_agent.config import GuidanceConfig, make_config
-from cedge_agent.data import GaussianNormalizer
-from cedge_agent.diffusion import TrajectoryPrior
-from cedge_agent.energies import EnergySet
-from cedge_agent.memory import keep_freed_memory
-from cedge_agent.precision import native_bfloat16, preset_dtype
+from cedge_agent.config import GuidanceConfig
+from cedge_agent.experiments.presets import make_config
+from cedge_agent.models.data import GaussianNormalizer
+from cedge_agent.models.diffusion import TrajectoryPrior
+from cedge_agent.models.energies import EnergySet
+from cedge_agent.runtime.memory import keep_freed_memory
+from cedge_agent.runtime.precision import native_bfloat16, preset_dtype
 
 DIMS = {"HalfCheetah": (17, 6), "Walker2d": (17, 6), "Hopper": (11, 3)}
 ENV_IDS = {r: f"{r}-source" for r in DIMS}

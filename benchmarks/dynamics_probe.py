@@ -26,11 +26,11 @@ import numpy as np
 import torch
 
 from cedge_agent.config import GuidanceConfig
-from cedge_agent.diffusion import TrajectoryPrior
-from cedge_agent.energies import EnergySet
-from cedge_agent.prior_quality import replayed_gap
-from cedge_agent.sampler import GuidedSampler
-from cedge_agent.synthetic import dynamics_error, segments_to_transitions
+from cedge_agent.diagnostics.prior_quality import replayed_gap
+from cedge_agent.models.diffusion import TrajectoryPrior
+from cedge_agent.models.energies import EnergySet
+from cedge_agent.sampling.sampler import GuidedSampler
+from cedge_agent.sampling.synthetic import dynamics_error, segments_to_transitions
 
 
 def ridge_correction(features: torch.Tensor, residuals: torch.Tensor, seed: int = 0) -> torch.Tensor:

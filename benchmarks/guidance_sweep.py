@@ -35,13 +35,12 @@ import time
 import numpy as np
 import torch
 
-from cedge_agent.config import GuidanceConfig
-from cedge_agent.diffusion import TrajectoryPrior
-from cedge_agent.energies import EnergySet
-from cedge_agent.config import robot_of
-from cedge_agent.prior_quality import replayed_gap, source_task
-from cedge_agent.sampler import GuidedSampler
-from cedge_agent.synthetic import dynamics_error, segments_to_transitions, two_stage_filter
+from cedge_agent.config import GuidanceConfig, robot_of
+from cedge_agent.diagnostics.prior_quality import replayed_gap, source_task
+from cedge_agent.models.diffusion import TrajectoryPrior
+from cedge_agent.models.energies import EnergySet
+from cedge_agent.sampling.sampler import GuidedSampler
+from cedge_agent.sampling.synthetic import dynamics_error, segments_to_transitions, two_stage_filter
 
 DEFAULT_SETTINGS = ["none@0/1", "all@1/1", "all@0.1/1", "all@0.1/0.1",
                     "all@0.3/1:form=mean", "all@0.1/0.05:form=x0,norm=1", "all@0.03/0.05:form=x0,norm=1",

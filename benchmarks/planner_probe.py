@@ -29,12 +29,12 @@ import time
 import gymnasium
 import numpy as np
 import torch
+from guidance_sweep import parse_setting
 
 import odrl_envs  # noqa: F401  (registers the worlds)
 from cedge_agent import CEDGEPlanner
-from cedge_agent.data import unnormalize_trajectories
-from cedge_agent.iql import IQL
-from guidance_sweep import parse_setting
+from cedge_agent.learners.iql import IQL
+from cedge_agent.models.data import unnormalize_trajectories
 from odrl_envs.evaluation import rollout_returns
 from odrl_envs.scores import normalized_score
 

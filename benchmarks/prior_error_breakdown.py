@@ -25,12 +25,12 @@ import argparse
 import numpy as np
 import torch
 
-from cedge_agent import diffusion
 from cedge_agent.config import GuidanceConfig
-from cedge_agent.data import SegmentDataset, unnormalize_trajectories
-from cedge_agent.diffusion import TrajectoryPrior, first_state_mask
-from cedge_agent.prior_quality import source_task
-from cedge_agent.sampler import GuidedSampler
+from cedge_agent.diagnostics.prior_quality import source_task
+from cedge_agent.models import diffusion
+from cedge_agent.models.data import SegmentDataset, unnormalize_trajectories
+from cedge_agent.models.diffusion import TrajectoryPrior, first_state_mask
+from cedge_agent.sampling.sampler import GuidedSampler
 from odrl_envs import datasets
 from odrl_envs.dynamics import TrueDynamics
 

@@ -19,13 +19,13 @@ import copy
 import time
 
 import torch
+from prior_error_breakdown import loss_at_levels, segments_error
 
-from cedge_agent.data import SegmentDataset
-from cedge_agent.diffusion import TrajectoryPrior, first_state_mask
-from cedge_agent.prior_quality import PriorProbe, source_task
+from cedge_agent.diagnostics.prior_quality import PriorProbe, source_task
+from cedge_agent.models.data import SegmentDataset
+from cedge_agent.models.diffusion import TrajectoryPrior, first_state_mask
 from odrl_envs import datasets
 from odrl_envs.dynamics import TrueDynamics
-from prior_error_breakdown import loss_at_levels, segments_error
 
 
 @torch.no_grad()

@@ -26,15 +26,15 @@ import dataclasses
 import time
 
 import torch
+from prior_low_noise_finetune import denoised_k1_error
 
-from cedge_agent.config import make_config
-from cedge_agent.data import SegmentDataset
-from cedge_agent.diffusion import TrajectoryPrior, _ema_update, lr_factor, prior_loss
-from cedge_agent.precision import preset_dtype
-from cedge_agent.prior_quality import PriorProbe, source_task
+from cedge_agent.diagnostics.prior_quality import PriorProbe, source_task
+from cedge_agent.experiments.presets import make_config
+from cedge_agent.models.data import SegmentDataset
+from cedge_agent.models.diffusion import TrajectoryPrior, ema_update, lr_factor, prior_loss
+from cedge_agent.runtime.precision import preset_dtype
 from odrl_envs import datasets
 from odrl_envs.dynamics import TrueDynamics
-from prior_low_noise_finetune import denoised_k1_error
 
 
 class VPrior(TrajectoryPrior):
@@ -87,7 +87,7 @@ def main() -> None:
             loss.backward()
             opt.step()
             sched.step()
-            _ema_update(ema, prior, pc.ema_decay, step)
+            ema_update(ema, prior, pc.ema_decay, step)
             done = step + 1
             if done % args.every == 0 or done == args.steps:
                 print(f"  {arm:2s} step {done}: loss {loss.item():.4f}, model error {probe.model_error(ema):.4f}, "

@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 
 import gymnasium
-import numpy as np
 import torch
 
 import odrl_envs  # noqa: F401  (registers the worlds)
@@ -24,7 +23,7 @@ from odrl_envs.scores import normalized_score
 
 
 def source_policy(task: str, env):
-    from odrl_envs.datasets.behaviour import load_behaviour_policy
+    from odrl_envs.datasets.shipped import load_behaviour_policy
 
     model, _ = load_behaviour_policy(task.split("-")[0], env=env)
     return lambda obs, episode: model.predict(obs, deterministic=episode % 2 == 0)[0]

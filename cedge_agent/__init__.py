@@ -2,6 +2,6 @@
 
 __version__ = "0.1.0"
 
-from cedge_agent.planner import CEDGEPlanner  # noqa: E402
+from cedge_agent.sampling.planner import CEDGEPlanner  # noqa: E402
 
 __all__ = ["CEDGEPlanner", "__version__"]

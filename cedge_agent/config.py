@@ -1,14 +1,8 @@
-"""All CEDGE hyperparameters, as frozen dataclasses with presets.
+"""CEDGE's hyperparameters as frozen, validated dataclasses: the prior, the energies, the guidance.
 
-Presets:
-- ``paper``: exactly the values of the method spec (issue 4), bracketed there.
-- ``cpu``: the same architecture with step budgets sized so that one full HalfCheetah target
-  (prior + energies) trains in well under an hour on 2 CPU cores, and bfloat16 sampling.
-- ``smoke``: tiny budgets and nets, seconds; for tests and wiring checks only.
-
-Robot-dependent architecture (horizon and U-Net channel multipliers) comes from ``ROBOT_ARCH``.
-Multipliers compound: channels[i] = base * prod(mults[: i + 1]), i.e. 32/128/256 for [1, 4, 2]
-and 32/64/128/256 for [1, 2, 2, 2].
+The defaults are the paper's values; the presets (``cedge_agent/presets/*.toml``) set the rest.
+U-Net channel multipliers compound: channels[i] = base * prod(mults[: i + 1]), i.e. 32/128/256
+for [1, 4, 2] and 32/64/128/256 for [1, 2, 2, 2].
 """
 
 from __future__ import annotations
@@ -18,22 +12,23 @@ import json
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-from cedge_agent.precision import preset_dtype
 from cedge_agent.validation import (
-    DTYPE, INTERVAL, SEED, STEPS, boolean, check_fields, int_tuple, integer, number, number_tuple, one_of, optional,
+    DTYPE,
+    INTERVAL,
+    SEED,
+    STEPS,
+    boolean,
+    check_fields,
+    int_tuple,
+    integer,
+    number,
+    number_tuple,
+    one_of,
+    optional,
 )
+from odrl_envs.tasks import ROBOTS
 
 MAX_CHANNELS = 1024  # widest U-Net layer a config may ask for (the paper's widest is 256)
-
-PRESETS = ("paper", "cpu", "smoke")
-
-# robot -> (horizon H, channel multipliers)
-ROBOT_ARCH: dict[str, tuple[int, tuple[int, ...]]] = {
-    "HalfCheetah": (4, (1, 4, 2)),
-    "Ant": (4, (1, 4, 2)),
-    "Walker2d": (32, (1, 2, 2, 2)),
-    "Hopper": (32, (1, 2, 2, 2)),
-}
 
 
 @dataclass(frozen=True)
@@ -267,22 +262,6 @@ class GuidanceConfig:
             "dynamics_rollout": number(0, 1),
         })
 
-    @classmethod
-    def ablation(cls, name: str, **kw: Any) -> "GuidanceConfig":
-        """The paper's ablations: none / domain / return / policy / all."""
-        table = {
-            "none": (False, False, False),
-            "domain": (True, False, False),
-            "return": (False, True, False),
-            "policy": (False, False, True),
-            "all": (True, True, True),
-        }
-        if name not in table:
-            raise ValueError(f"ablation {name!r} unknown; expected one of {sorted(table)}")
-        d, r, p = table[name]
-        return cls(use_domain=d, use_return=r, use_policy=p, **kw)
-
-
 @dataclass(frozen=True)
 class CEDGEConfig:
     """Everything for one robot: prior, energies, guidance, seed."""
@@ -295,7 +274,9 @@ class CEDGEConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        check_fields(self, {"robot": one_of(*ROBOT_ARCH), "preset": one_of(*PRESETS), "seed": SEED})
+        check_fields(self, {"robot": one_of(*ROBOTS), "seed": SEED})
+        if not isinstance(self.preset, str) or not self.preset:
+            raise ValueError(f"CEDGEConfig: preset must be a preset's name, got {self.preset!r}")
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -324,103 +305,3 @@ def prior_config_from_dict(d: dict[str, Any]) -> PriorConfig:
     d["dim_mults"] = tuple(d["dim_mults"])
     d["betas"] = tuple(d["betas"])
     return PriorConfig(**d)
-
-
-# Diffuser's value guidance for locomotion (its config/locomotion.py): scale 0.1 and no gradient at
-# the last 2 steps, HalfCheetah 0.001 and 4; the gradient scaled by the posterior variance.
-DIFFUSER_VALUE_GUIDANCE: dict[str, tuple[float, int]] = {"HalfCheetah": (0.001, 4)}
-DIFFUSER_VALUE_GUIDANCE_DEFAULT = (0.1, 2)
-
-
-def diffuser_guidance(robot: str, base: GuidanceConfig) -> GuidanceConfig:
-    """The Diffuser baseline's sampling: guided by the return-to-go value alone (E2 of an energy set
-    with ``return_target="rtg"``) in Diffuser's form and strengths, ranked by it, temperature 1.
-    Diffuser takes two gradient steps per denoising step; here one, as for every other method.
-    No dynamics pull: the baseline as published."""
-    scale, stop = DIFFUSER_VALUE_GUIDANCE.get(robot, DIFFUSER_VALUE_GUIDANCE_DEFAULT)
-    return dataclasses.replace(
-        base, use_domain=False, use_return=True, use_policy=False, lambda_return=1.0, form="mean",
-        guidance_scale=scale, guidance_clip=None, normalize_terms=False, stop_grad_steps=stop, skip_noisiest=0,
-        temperature=1.0, dynamics_pull=0.0, dynamics_rollout=0.0,  # the baseline as published: no dynamics model
-    )
-
-
-def robot_of(task: str) -> str:
-    """'HalfCheetah-gravity-0.5' -> 'HalfCheetah'."""
-    robot = task.split("-")[0]
-    if robot not in ROBOT_ARCH:
-        raise ValueError(f"task {task!r}: robot {robot!r} unknown; expected one of {sorted(ROBOT_ARCH)}")
-    return robot
-
-
-def make_config(preset: str = "paper", robot: str = "HalfCheetah", seed: int = 0, device: str = "cpu",
-                **overrides: Any) -> CEDGEConfig:
-    """Build the config of a preset for a robot (or a task id such as 'Walker2d-friction-0.5').
-
-    ``device`` is where the run computes: the cpu preset's bfloat16 becomes float32 on hardware
-    that emulates bfloat16 (:mod:`cedge_agent.precision`). ``overrides`` replace top-level fields
-    (``prior=``, ``energy=``, ``guidance=``).
-    """
-    if preset not in PRESETS:
-        raise ValueError(f"preset {preset!r} unknown; expected one of {PRESETS}")
-    robot = robot_of(robot)
-    horizon, mults = ROBOT_ARCH[robot]
-    prior = PriorConfig(horizon=horizon, dim_mults=mults)
-    energy = EnergyConfig()
-    # compiled sampling: ~2x on CPU (benchmarks/bench_sampler.py) for ~1 minute of compilation per
-    # batch size, paid back within a few planner decisions or generation batches
-    guidance = GuidanceConfig(compile=preset in ("paper", "cpu"))
-    if preset == "cpu":
-        low = preset_dtype(device)  # bfloat16 where native (AMX, AVX-512, GPUs), float32 on AVX2-only CPUs
-        # Measured on the loaded 2-core box with torch.set_num_threads(1): 0.105 s per prior step and
-        # 0.059 s per energy step (HalfCheetah, batch 64): 8k + 6k steps ~ 20 min in total.
-        # Large bfloat16 batches (AMX), warm-up + cosine, Diffuser's first-action weight: the number of
-        # segments seen decides whether a short-trained prior models the physics and can plan.
-        # H = 4: 5,000 x 1,024 = 5.1M segments (10x the plain recipe's 8,000 x 64). H = 32 costs ~8x
-        # more per segment: 5,000 x 256 = 1.3M segments fit its 30-minute budget.
-        big = horizon <= 8
-        prior = dataclasses.replace(
-            prior, steps=5_000, batch_size=1_024 if big else 256, lr=1e-3 if big else 5e-4, warmup_steps=250,
-            lr_final_ratio=0.05, ema_decay=0.998, action_weight=10.0, dtype=low, log_every=50,
-            ckpt_every=500, model_error_every=500,
-        )
-        # return-to-go target, as Diffuser's value: a 4-step segment return is nearly fixed by the
-        # first state, so ranking candidates of one state by it does nothing
-        energy = dataclasses.replace(energy, steps=6_000, lr=1e-3, log_every=50, ckpt_every=1_000, return_target="rtg")
-        # Kept at 6,000 x 64 in float32. Measured and not adopted (docs/RESULTS.md, stop 29): 750 x 512 in
-        # bfloat16 with the dynamics model at 3,000 x 256, lr 3e-3, trains 4.7x faster on HalfCheetah with
-        # every held-out loss lower, but the CEDGE-Policy trained on its synthetic data flipped the
-        # cheetah in 12 of 40 episodes on one of three seeds (37.5 against 51.8).
-        # Half-width return network (16/64/128 for H=4). Measured on the loaded 2-core box, 1 thread:
-        # its gradient at 640 samples drops 70 -> 32 ms (fp32), 49 -> 32 ms (bf16); it ranks the 64
-        # candidates and guides, the prior (full width) still generates. The paper preset keeps 32.
-        energy = dataclasses.replace(energy, return_base_channels=16)
-        # The paper's form at a tenth of its strength, the drift clipped to a tenth of the score's norm:
-        # chosen on HalfCheetah-gravity-0.5 (benchmarks/guidance_sweep.py, docs/RESULTS.md), the only
-        # setting measured whose guided and guided + filtered samples are not less physical than the
-        # prior's own; every stronger setting, in every form, fools the domain classifiers and
-        # raises the target-dynamics error.
-        guidance = dataclasses.replace(guidance, dtype=low, guidance_scale=0.1, guidance_clip=0.1)
-        # The target dynamics model and its pull (an addition to the paper's three energies): chosen on
-        # the dev tasks HalfCheetah-gravity-0.5, HalfCheetah-friction-0.1 and Hopper-gravity-0.5, where
-        # alone among the settings measured it makes guided (and filtered) samples more physical than
-        # the prior's own: target-dynamics RMSE 0.471 -> 0.335, 0.489 -> 0.323, 0.158 -> 0.131 with
-        # the setting above (docs/RESULTS.md, docs/results/guidance_sweep_*_dynamics.txt).
-        energy = dataclasses.replace(energy, dynamics=True)
-        # Kept at the stop-21 model and pull. Measured and not adopted (docs/RESULTS.md): a source
-        # dynamics model trained to precision (dynamics_target_batch_size=0, dynamics_standardize,
-        # dynamics_lr=3e-3, bfloat16, 2,048 rows) with a full rollout (dynamics_rollout=1) makes the
-        # synthetic transitions far more physical by one-step RMSE (HalfCheetah-gravity-0.5 0.290 ->
-        # 0.182; Hopper-gravity-0.5 0.107 -> 0.056) but they follow the SOURCE physics, and the
-        # policies trained on them fell (30 episodes: 52.1 -> 39.5, cheetahs flipping in the
-        # half-gravity world; Hopper 24.8 -> 9.8).
-        guidance = dataclasses.replace(guidance, dynamics_pull=0.6)
-    elif preset == "smoke":
-        prior = dataclasses.replace(
-            prior, base_channels=8, time_emb_dim=8, n_groups=4, steps=60, batch_size=32,
-            ema_decay=0.99, lr=2e-3, log_every=10, ckpt_every=30,
-        )
-        energy = dataclasses.replace(energy, hidden=32, steps=60, batch_size=32, lr=2e-3, log_every=10, ckpt_every=30)
-        guidance = dataclasses.replace(guidance, n_candidates=8)
-    cfg = CEDGEConfig(robot=robot, preset=preset, prior=prior, energy=energy, guidance=guidance, seed=seed)
-    return dataclasses.replace(cfg, **overrides) if overrides else cfg

@@ -13,22 +13,9 @@
 __version__ = "0.1.0"
 
 from odrl_envs import tasks  # callable module: odrl_envs.tasks(robot=None, kind=None) -> [TaskSpec]
-from odrl_envs.envs import (  # noqa: E402  (importing envs registers every id with gymnasium)
-    ROBOTS,
-    AntODRLObservation,
-    make,
-    make_shifted,
-)
+from odrl_envs.envs import ROBOTS, AntODRLObservation, make, make_shifted  # noqa: E402  (importing envs registers every id with gymnasium)
 from odrl_envs.scores import normalized_score, reference_scores  # noqa: E402
-from odrl_envs.tasks import (  # noqa: E402
-    Shift,
-    TaskSpec,
-    UnknownTaskError,
-    get_task,
-    make_shift,
-    resolve_task_id,
-    task_ids,
-)
+from odrl_envs.tasks import Shift, TaskSpec, UnknownTaskError, get_task, make_shift, resolve_task_id, task_ids  # noqa: E402
 
 __all__ = [
     "ROBOTS",

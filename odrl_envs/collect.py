@@ -17,6 +17,20 @@ import os
 import sys
 
 from odrl_envs.argtypes import cli_int
+from odrl_envs.atomic import check_writable_dir
+from odrl_envs.datasets import write_dataset
+from odrl_envs.datasets.behaviour import format_policy_table, policy_table_row, train_behaviour, warm_start_config
+from odrl_envs.datasets.collection import (
+    DEFAULT_FINETUNE_STEPS,
+    DEFAULT_SOURCE_ENVS,
+    EXPERT_FINETUNE_STEPS,
+    collect_source,
+    collect_target,
+    default_finetune_steps,
+)
+from odrl_envs.datasets.shipped import BehaviourConfig, default_export_dir, shipped_robots
+from odrl_envs.datasets.store import dataset_path, default_target_policy, target_quality_note
+from odrl_envs.tasks import resolve_task_id
 
 _COUNT = cli_int(1, 100_000_000)
 _SEED = cli_int(0, 2**31 - 1)
@@ -26,8 +40,6 @@ _EVAL_EVERY = cli_int(100, 10_000_000)  # behaviour.MIN_EVAL_EVERY; not imported
 
 def _behaviour(args) -> int:
     import torch
-
-    from odrl_envs.datasets.behaviour import BehaviourConfig, default_export_dir, train_behaviour, warm_start_config
 
     torch.set_num_threads(args.threads)
     if (args.robot is None) == (args.task is None):
@@ -68,8 +80,6 @@ def _behaviour(args) -> int:
 def _policies(args) -> int:
     import torch
 
-    from odrl_envs.datasets.behaviour import format_policy_table, policy_table_row, shipped_robots
-
     torch.set_num_threads(args.threads)
     robots = args.robots or shipped_robots()
     print(format_policy_table([policy_table_row(r, data_transitions=args.transitions) for r in robots]))
@@ -91,7 +101,6 @@ def _report(path: str, meta: dict) -> None:
 def _check_out(path: str, overwrite: bool) -> None:
     """Refuse before collecting for minutes: an existing file (unless --overwrite), a directory, or
     a place that cannot be written."""
-    from odrl_envs.atomic import check_writable_dir
 
     if os.path.isdir(path):
         raise ValueError(f"--out {path} is a directory; name the .hdf5 file to write")
@@ -103,10 +112,6 @@ def _check_out(path: str, overwrite: bool) -> None:
 
 def _source(args) -> int:
     import torch
-
-    from odrl_envs.datasets import write_dataset
-    from odrl_envs.datasets.collection import collect_source
-    from odrl_envs.datasets.store import dataset_path
 
     torch.set_num_threads(args.threads)
     path = args.out or dataset_path(args.robot, "source", args.transitions, args.seed)
@@ -122,19 +127,12 @@ def _source(args) -> int:
 def _target(args) -> int:
     import torch
 
-    from odrl_envs.datasets import write_dataset
-    from odrl_envs.datasets.collection import collect_target
-    from odrl_envs.datasets.store import dataset_path
-
     torch.set_num_threads(args.threads)
-    from odrl_envs.tasks import resolve_task_id
 
     args.task = resolve_task_id(args.task)
     if args.task.endswith("-source"):
         raise ValueError(f"--task {args.task} is a source world; target data need a target task such as "
                          "HalfCheetah-gravity-0.5 (source data: `collect source --robot ROBOT`)")
-    from odrl_envs.datasets.collection import default_finetune_steps
-    from odrl_envs.datasets.store import default_target_policy
 
     target_policy = default_target_policy(args.task, args.quality, args.finetune_steps, args.policy_dir)
     if target_policy is not None:  # the store's data of this task and quality: its target-world policy as it is
@@ -160,7 +158,6 @@ def _target(args) -> int:
     _report(path, meta)
     if args.finetune_steps:
         print(f"fine-tuned {args.finetune_steps} SAC steps in {meta['finetune_wall_s']:.0f} s before collecting")
-    from odrl_envs.datasets.store import target_quality_note
 
     note = target_quality_note(meta)
     if note:
@@ -204,8 +201,6 @@ def build_parser() -> argparse.ArgumentParser:
                      help="source data collected (16 envs, as the data store does) to score each policy (D4RL's size)")
     pol.add_argument("--threads", type=_THREADS, default=1, help="torch CPU threads")
     pol.set_defaults(func=_policies)
-
-    from odrl_envs.datasets.collection import DEFAULT_FINETUNE_STEPS, DEFAULT_SOURCE_ENVS, EXPERT_FINETUNE_STEPS
 
     s = sub.add_parser("source", help="roll the medium policy out in {Robot}-source (stochastic actions)")
     s.add_argument("--robot", required=True, choices=["HalfCheetah", "Hopper", "Walker2d", "Ant"])

@@ -8,6 +8,8 @@ from functools import lru_cache
 
 import numpy as np
 
+from odrl_envs.tasks import resolve_task_id
+
 
 @lru_cache(maxsize=1)
 def reference_scores() -> dict[str, tuple[float, float]]:
@@ -19,8 +21,6 @@ def reference_scores() -> dict[str, tuple[float, float]]:
 
 
 def _canonical(task: str) -> str:
-    from odrl_envs.tasks import resolve_task_id  # lazy: tasks imports nothing from here
-
     return resolve_task_id(task)
 
 

@@ -27,13 +27,7 @@ from typing import Callable, Sequence
 
 import gymnasium
 
-from odrl_envs.tasks import (
-    KINEMATIC_JOINTS,
-    MORPH_FACTORS,
-    MORPH_TORSO_RADIUS,
-    Shift,
-    check_robot,
-)
+from odrl_envs.tasks import KINEMATIC_JOINTS, MORPH_FACTORS, MORPH_TORSO_RADIUS, Shift, check_robot
 
 ASSETS_DIR = os.path.join(os.path.dirname(gymnasium.__file__), "envs", "mujoco", "assets")
 

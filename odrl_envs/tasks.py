@@ -347,6 +347,14 @@ def resolve_task_id(task: str) -> str:
     raise UnknownTaskError(msg)
 
 
+def robot_of(task: str) -> str:
+    """The robot of a task id (canonical or ODRL spelling) or of a robot name:
+    'HalfCheetah-gravity-0.5' -> 'HalfCheetah'. ValueError, with close matches, for an unknown id."""
+    if task in ROBOTS:
+        return task
+    return resolve_task_id(task).split("-")[0]
+
+
 def get_task(task: str) -> TaskSpec:
     """The TaskSpec of a canonical id or ODRL spelling (see :func:`resolve_task_id`)."""
     return catalogue()[resolve_task_id(task)]

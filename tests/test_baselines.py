@@ -10,13 +10,13 @@ import sys
 import numpy as np
 import pytest
 import torch
-
-from cedge_agent.baselines.dara import DARAConfig, augment_rewards, dynamics_log_ratio, train_classifiers
-from cedge_agent.baselines.td3bc import TD3BC, TD3BCConfig, export_td3, train_td3bc
-from cedge_agent.energies import DomainEnergy
-from cedge_agent.offline_rl import MixedSampler
 from test_cedge_helpers import one_thread, rollout_dataset
 from test_iql import bandit
+
+from cedge_agent.learners.dara import DARAConfig, augment_rewards, dynamics_log_ratio, train_classifiers
+from cedge_agent.learners.offline_rl import MixedSampler
+from cedge_agent.learners.td3bc import TD3BC, TD3BCConfig, export_td3, train_td3bc
+from cedge_agent.models.energies import DomainEnergy
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
@@ -165,7 +165,7 @@ def test_baselines_run_through_train_py_and_reload(method, zip_class, tmp_path, 
 
 
 # ---- BOSA -------------------------------------------------------------------------------------------
-from cedge_agent.baselines.bosa import BOSA, BOSAConfig, ConditionalVAE, train_bosa  # noqa: E402
+from cedge_agent.learners.bosa import BOSA, BOSAConfig, ConditionalVAE, train_bosa  # noqa: E402
 
 BOSA_SMALL = BOSAConfig(hidden_dim=16, vae_hidden=16, ensemble=3, batch_size=16, max_steps=40, vae_steps=10,
                         log_every=10, checkpoint_every=20, eval_every=0)
@@ -262,7 +262,7 @@ def test_bosa_pretrains_its_vaes_before_touching_actor_and_critics_and_resumes_e
 
 
 # ---- MOBODY -----------------------------------------------------------------------------------------
-from cedge_agent.baselines.mobody import MOBODY, MOBODYConfig, train_mobody  # noqa: E402
+from cedge_agent.learners.mobody import MOBODY, MOBODYConfig, train_mobody  # noqa: E402
 
 MOBODY_SMALL = MOBODYConfig(hidden_dim=16, latent_dim=8, batch_size=16, max_steps=40, model_steps=10,
                             rollout_every=5, rollout_starts=8, rollout_horizon=3, rollout_buffer=200,

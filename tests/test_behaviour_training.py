@@ -12,15 +12,13 @@ import numpy as np
 import pytest
 import torch
 
-from odrl_envs.datasets.behaviour import (
+from odrl_envs.datasets.behaviour import behaviour_command, train_behaviour, warm_start_config
+from odrl_envs.datasets.shipped import (
     D4RL_MEDIUM_SCORES,
-    BehaviourConfig,
-    behaviour_command,
     POLICY_DIR,
+    BehaviourConfig,
     config_from_json,
-    warm_start_config,
     load_behaviour_policy,
-    train_behaviour,
 )
 from odrl_envs.evaluation import rollout_returns
 
@@ -30,7 +28,8 @@ CONFIG = dict(robot="Hopper", max_timesteps=600, eval_every=200, eval_episodes=1
 SCRIPT = """
 import sys, torch
 torch.set_num_threads(1)
-from odrl_envs.datasets.behaviour import BehaviourConfig, train_behaviour
+from odrl_envs.datasets.behaviour import train_behaviour
+from odrl_envs.datasets.shipped import BehaviourConfig
 train_behaviour(BehaviourConfig(**{config}), sys.argv[1], export_dir=sys.argv[2])
 """
 
@@ -212,7 +211,7 @@ def test_a_target_medium_config_trains_in_the_target_world_to_a_third_of_its_exp
 
 def test_a_target_expert_config_trains_toward_the_expert_return_and_says_so_when_it_falls_short(tmp_path):
     from odrl_envs import collect
-    from odrl_envs.datasets.behaviour import default_export_dir
+    from odrl_envs.datasets.shipped import default_export_dir
 
     config = BehaviourConfig.matching_target_expert("Hopper-gravity-0.5", seed=3)
     assert (config.band_low, config.stop_score, config.band_high) == (92.0, 100.0, 108.0)

@@ -64,9 +64,9 @@ def one_thread():
 def smoke_models(run_dir: str):
     """The smoke-preset prior and energies of HalfCheetah trained on small random-action data:
     (source, target, config, prior, energies), written to ``run_dir``."""
-    from cedge_agent.config import make_config
-    from cedge_agent.diffusion import train_prior
-    from cedge_agent.energies import train_energies
+    from cedge_agent.experiments.presets import make_config
+    from cedge_agent.models.energies import train_energies
+    from cedge_agent.training.prior import train_prior
 
     src = rollout_dataset(n_episodes=3, ep_len=40, seed=0)
     trg = rollout_dataset(n_episodes=2, ep_len=40, seed=10)

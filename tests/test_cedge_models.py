@@ -8,14 +8,16 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-
-from cedge_agent.config import GuidanceConfig, make_config
-from cedge_agent.data import GaussianNormalizer, SegmentDataset
-from cedge_agent.diffusion import TrajectoryPrior, prior_loss, train_prior
-from cedge_agent.energies import DomainEnergy, EnergySet, train_energies
-from cedge_agent.nets import TemporalConv, TemporalDown, TemporalUp, TemporalUnet, conv_path
-from cedge_agent.sampler import GuidedSampler
 from test_cedge_helpers import one_thread, rollout_dataset, smoke_models, toy_dynamics_dataset
+
+from cedge_agent.config import GuidanceConfig
+from cedge_agent.experiments.presets import make_config
+from cedge_agent.models.data import GaussianNormalizer, SegmentDataset
+from cedge_agent.models.diffusion import TrajectoryPrior, prior_loss
+from cedge_agent.models.energies import DomainEnergy, EnergySet, train_energies
+from cedge_agent.models.nets import TemporalConv, TemporalDown, TemporalUnet, TemporalUp, conv_path
+from cedge_agent.sampling.sampler import GuidedSampler
+from cedge_agent.training.prior import train_prior
 
 _threads = pytest.fixture(scope="module", autouse=True)(one_thread)
 
@@ -168,7 +170,7 @@ def test_bfloat16_samples_match_float32_within_tolerance(trained, monkeypatch, c
 def test_fused_group_norm_mish_equals_the_reference_forward_and_backward(length, channels):
     # the fused op must equal Mish(GroupNorm) of torch, values and all three gradients, to
     # float32 rounding; and its hand-written backward must pass a float64 numerical gradcheck
-    from cedge_agent.nets import group_norm_mish
+    from cedge_agent.models.nets import group_norm_mish
     torch.manual_seed(length)
     x = (torch.randn(6, length, channels) * 3 + 1).requires_grad_(True)
     w = (torch.randn(channels) + 1).requires_grad_(True)
@@ -186,7 +188,7 @@ def test_fused_group_norm_mish_equals_the_reference_forward_and_backward(length,
 
 
 def test_fast_mish_equals_torch_mish_without_overflow():
-    from cedge_agent.nets import mish
+    from cedge_agent.models.nets import mish
     x = torch.linspace(-60.0, 100.0, 20001)
     y = mish(x)
     assert torch.isfinite(y).all()
@@ -196,7 +198,7 @@ def test_fast_mish_equals_torch_mish_without_overflow():
 def test_one_exp_mish_and_its_derivative_match_the_float64_closed_form():
     # the fused norm's Mish (one exp per entry) against y tanh(softplus(y)) and its autograd
     # derivative in float64, across the range where exp overflows; the input is left untouched
-    from cedge_agent.nets import _mish_and_grad
+    from cedge_agent.models.nets import _mish_and_grad
     y = torch.cat([torch.linspace(-100.0, 100.0, 40001), torch.tensor([-1e4, -88.5, 0.0, 20.0, 88.8, 1e4])])
     y_copy = y.clone()
     out_only, none = _mish_and_grad(y, need_grad=False)
@@ -215,7 +217,7 @@ def test_one_exp_mish_and_its_derivative_match_the_float64_closed_form():
 def test_temporal_linear_is_one_flat_matmul_equal_to_f_linear():
     # (B, L, K) inputs, contiguous or not, give F.linear's values; the 1x1 convolution's input
     # gradient under torch.func.grad (the guidance's path) equals its closed form 2 W^T (W x + b)
-    from cedge_agent.nets import _linear_blc
+    from cedge_agent.models.nets import _linear_blc
     torch.manual_seed(0)
     w, b = torch.randn(7, 5), torch.randn(7)
     x = torch.randn(4, 5, 6).transpose(1, 2)  # (4, 6, 5), not contiguous
@@ -276,7 +278,7 @@ def test_default_return_width_leaves_the_config_json_and_energy_metadata_unchang
 
 def test_policy_energy_can_guide_actions_only():
     """state_grad=False: zero gradient on the states, the same gradient on the actions, same value."""
-    from cedge_agent.energies import PolicyEnergy
+    from cedge_agent.models.energies import PolicyEnergy
 
     torch.manual_seed(0)
     e3 = PolicyEnergy(5, 3, hidden=16)
@@ -296,7 +298,7 @@ def _toy_noised_energies(steps: int):
     """A noise-conditional domain energy trained by `noised_domain_loss` on the toy worlds
     (target: s' = s + 0.1 a + 0.3): (energies, normalizer, source segments, target segments)."""
     from cedge_agent.config import EnergyConfig
-    from cedge_agent.energies import noised_domain_loss
+    from cedge_agent.models.energies import noised_domain_loss
 
     torch.manual_seed(0)
     src, trg = toy_dynamics_dataset(0.0, seed=0), toy_dynamics_dataset(0.3, seed=1)
@@ -321,7 +323,7 @@ def test_noised_domain_loss_is_two_cross_entropies_and_the_level_is_an_input():
     with torch.no_grad():  # logits 0: each classifier's cross-entropy is log 2
         for clf in (es.domain.clf_sas, es.domain.clf_sa):
             clf[-1].weight.zero_(); clf[-1].bias.zero_()
-    from cedge_agent.energies import noised_domain_loss
+    from cedge_agent.models.energies import noised_domain_loss
 
     assert noised_domain_loss(es, prior, xs[:8], xt[:8]).item() == pytest.approx(2 * np.log(2), rel=1e-6)
     assert es.domain.clf_sa[0].in_features == 1 + 1 + 1  # s, a and k / T
@@ -465,11 +467,10 @@ def test_dynamics_steps_train_the_dynamics_model_alone_and_leave_the_energies_as
 
 
 def test_energy_warmup_cosine_schedule_bf16_and_their_defaults_leave_hashes_alone(tmp_path):
-    import dataclasses as dc
 
     from cedge_agent.checkpoints import load_training_state
     from cedge_agent.config import EnergyConfig, energy_dict
-    from cedge_agent.diffusion import lr_factor
+    from cedge_agent.models.diffusion import lr_factor
 
     assert not {"dtype", "warmup_steps", "lr_final_ratio", "dynamics_steps"} & set(energy_dict(EnergyConfig()))
     src, trg, cfg, prior = _toy_dynamics_setup(tmp_path, steps=30, warmup_steps=5, lr_final_ratio=0.1,
@@ -489,9 +490,8 @@ def test_energy_warmup_cosine_schedule_bf16_and_their_defaults_leave_hashes_alon
 
 
 def test_validation_losses_are_reproducible_fall_with_training_and_use_normalized_state_units(tmp_path):
-    import dataclasses as dc
 
-    from cedge_agent.energies import validation_losses
+    from cedge_agent.models.energies import validation_losses
 
     src, trg, cfg, prior = _toy_dynamics_setup(tmp_path, steps=200, lr=1e-3, dynamics_standardize=True)
     es = train_energies(src, trg, prior, cfg, str(tmp_path / "e"), progress=False)
@@ -510,7 +510,7 @@ def test_validation_losses_are_reproducible_fall_with_training_and_use_normalize
         assert first[k] < untrained[k], k
     # the dynamics figure is the target head's next-state MSE in normalized units, not / delta_std
     gen = torch.Generator().manual_seed(3)
-    from cedge_agent.energies import energy_losses
+    from cedge_agent.models.energies import energy_losses
     energy_losses(es, prior, v_src, v_trg, lambda d: d.rtg, 512, gen)  # the draws before it
     s, a, s2 = v_trg.sample_transitions(512, gen)
     with torch.no_grad():

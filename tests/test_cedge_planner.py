@@ -8,10 +8,10 @@ import pytest
 import torch
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
+from test_cedge_helpers import one_thread, smoke_planner
 
 from cedge_agent import CEDGEPlanner
-from cedge_agent.diffusion import TrajectoryPrior
-from test_cedge_helpers import one_thread, smoke_planner
+from cedge_agent.models.diffusion import TrajectoryPrior
 
 _threads = pytest.fixture(scope="module", autouse=True)(one_thread)
 
@@ -74,7 +74,7 @@ def test_candidate_scores_decide_which_candidate_each_env_executes(planner):
 
 def _critic(src, seed=0):
     """An IQL learner of the planner's sizes (random networks, the data's normalizer, bounds [-2, 2])."""
-    from cedge_agent.iql import IQL, IQLConfig
+    from cedge_agent.learners.iql import IQL, IQLConfig
 
     torch.manual_seed(seed)
     obs = np.asarray(src["observations"], np.float32)
@@ -109,7 +109,7 @@ def test_a_critic_ranks_by_min_q_of_the_first_action_and_round_trips(planner, tm
     with pytest.raises(ValueError, match="critic.pt is missing or differs"):
         CEDGEPlanner.load(str(tmp_path / "p"))
     with pytest.raises(ValueError, match="critic: an IQL learner for obs 11"):
-        from cedge_agent.iql import IQL
+        from cedge_agent.learners.iql import IQL
 
         CEDGEPlanner(p.prior, p.energies, p.guidance, p.action_space, critic=IQL(11, 3))
 
@@ -212,7 +212,7 @@ def test_compiled_sampler_draws_the_eager_samples(planner):
     import dataclasses
     import shutil
 
-    from cedge_agent.sampler import GuidedSampler
+    from cedge_agent.sampling.sampler import GuidedSampler
 
     p, _, src = planner
     first = p.prior.normalizer.normalize(torch.as_tensor(src["observations"][:5], dtype=torch.float32))
@@ -251,7 +251,7 @@ def test_compiled_sampler_skipping_guards_still_picks_each_calls_graph(planner):
     function) every call still runs its own compiled graph."""
     import dataclasses
 
-    from cedge_agent.sampler import GuidedSampler
+    from cedge_agent.sampling.sampler import GuidedSampler
 
     p, _, src = planner
     g = dataclasses.replace(p.guidance, stop_grad_steps=2)  # steps k <= 2 are unguided: a second graph
@@ -273,14 +273,14 @@ def test_compiled_sampler_skipping_guards_still_picks_each_calls_graph(planner):
         torch.set_num_threads(threads)
     # every key compiled once and then ran on the telling guards alone: none had to fall back to the
     # full evaluation (as a graph sent to eager mode by dynamo's recompile limit would)
-    from cedge_agent.sampler import _CAN_SKIP_GUARDS
+    from cedge_agent.sampling.sampler import _CAN_SKIP_GUARDS
 
     assert len(compiled._warm_graphs) == (12 if _CAN_SKIP_GUARDS else 0), len(compiled._warm_graphs)
     assert not compiled._guarded_graphs, compiled._guarded_graphs
 
 
 def test_graph_batch_reuses_graphs_of_at_most_twice_the_rows():
-    from cedge_agent.planner import graph_batch
+    from cedge_agent.sampling.planner import graph_batch
 
     for n in (1, 2, 5, 10, 37, 64):
         sizes: set[int] = set()
@@ -316,7 +316,7 @@ def test_failed_compilation_falls_back_to_eager_once(planner):
     import dataclasses
     import warnings
 
-    from cedge_agent.sampler import GuidedSampler
+    from cedge_agent.sampling.sampler import GuidedSampler
 
     p, _, src = planner
     first = p.prior.normalizer.normalize(torch.as_tensor(src["observations"][:3], dtype=torch.float32))
@@ -354,11 +354,12 @@ def test_a_planner_without_a_ranking_energy_draws_one_candidate_per_env(planner)
 def test_a_planner_with_the_dynamics_pull_round_trips_and_differs_from_one_without(planner, tmp_path):
     import dataclasses
 
-    from cedge_agent.energies import train_energies
     from test_cedge_helpers import rollout_dataset
 
+    from cedge_agent.models.energies import train_energies
+
     p, _, src = planner
-    from cedge_agent.config import make_config
+    from cedge_agent.experiments.presets import make_config
 
     trg = rollout_dataset(n_episodes=2, ep_len=40, seed=10)
     cfg = make_config("smoke", "HalfCheetah")

@@ -6,12 +6,12 @@ import math
 
 import pytest
 import torch
+from test_cedge_helpers import one_thread
 
 from cedge_agent.config import GuidanceConfig
-from cedge_agent.diffusion import CosineSchedule
-from cedge_agent.nets import SinusoidalPosEmb
-from cedge_agent.sampler import GuidedSampler
-from test_cedge_helpers import one_thread
+from cedge_agent.models.diffusion import CosineSchedule
+from cedge_agent.models.nets import SinusoidalPosEmb
+from cedge_agent.sampling.sampler import GuidedSampler
 
 T = 20
 M, V = 0.0, 1.0  # data: every entry ~ N(M, V) independently

@@ -11,11 +11,12 @@ import odrl_envs  # noqa: F401
 from odrl_envs import collect
 from odrl_envs.datasets import DatasetError, dataset_path, iter_episodes, load, read_dataset
 from odrl_envs.datasets import behaviour as B
+from odrl_envs.datasets import shipped as S
 from odrl_envs.datasets.collection import BatchedActor, collect_source, collect_target, rollout
 from odrl_envs.scores import normalized_score
 
 ROBOT = "HalfCheetah"
-SHIPPED = os.path.join(B.POLICY_DIR, ROBOT, B.WEIGHTS_FILE)
+SHIPPED = os.path.join(S.POLICY_DIR, ROBOT, S.WEIGHTS_FILE)
 
 
 @pytest.fixture(scope="module")
@@ -25,12 +26,12 @@ def policy_dir(tmp_path_factory):
     if os.path.exists(SHIPPED):
         return os.path.dirname(SHIPPED)
     root = tmp_path_factory.mktemp("policy")
-    config = B.BehaviourConfig(robot=ROBOT, seed=0, buffer_size=1_000)
+    config = S.BehaviourConfig(robot=ROBOT, seed=0, buffer_size=1_000)
     run_dir = os.path.join(root, "run")
     os.makedirs(run_dir)
-    model = B._build_sac(config, gymnasium.make(B.source_env_id(ROBOT)))
+    model = S.build_sac(config, gymnasium.make(S.source_env_id(ROBOT)))
     state = {"wall_time_s": 0.0, "candidate": {"timesteps": 0, "score": 0.0, "returns": [0.0]}, "done": True}
-    save_file(B.policy_tensors(model), os.path.join(run_dir, "candidate.safetensors"))
+    save_file(S.policy_tensors(model), os.path.join(run_dir, "candidate.safetensors"))
     B._save_checkpoint(run_dir, model, state)
     B.export_policy(config, run_dir, os.path.join(root, "export"))
     return os.path.join(root, "export")
@@ -58,10 +59,10 @@ def test_source_collection_end_to_end(source_2000, policy_dir, tmp_path):
     returns = [e["rewards"].astype(np.float64).sum() for e in episodes]
     assert meta["return_mean"] == pytest.approx(np.mean(returns), rel=1e-5)
     assert meta["normalized_score"] == pytest.approx(normalized_score("HalfCheetah-source", np.mean(returns)), rel=1e-5)
-    assert meta["behaviour_sha256"] == B.file_sha256(os.path.join(policy_dir, B.WEIGHTS_FILE))
+    assert meta["behaviour_sha256"] == S.file_sha256(os.path.join(policy_dir, S.WEIGHTS_FILE))
     assert meta["kind"] == "source" and meta["seed"] == 3 and meta["n_complete_episodes"] == 2
     # Actions are stochastic: not the policy's deterministic (tanh(mean)) actions.
-    model, _ = B.load_behaviour_policy(ROBOT, policy_dir=policy_dir)
+    model, _ = S.load_behaviour_policy(ROBOT, policy_dir=policy_dir)
     mean_actions = BatchedActor(model, deterministic=True)(ds["observations"][:50])
     assert np.abs(mean_actions - ds["actions"][:50]).max() > 1e-2
     # Rewards and successors are the simulator's: replay the first steps of episode 0.
@@ -111,7 +112,7 @@ def test_worker_processes_collect_exactly_what_one_process_does():
     # Hopper falls often, so episodes end at different steps in different workers; three workers
     # over seven envs split them unevenly. The merged data and the actor's generator afterwards
     # must equal the single-process ones bit for bit.
-    model, _ = B.load_behaviour_policy("Hopper")
+    model, _ = S.load_behaviour_policy("Hopper")
     one_actor, many_actor = BatchedActor(model, seed=5), BatchedActor(model, seed=5)
     one, one_stats = rollout(one_actor, "Hopper-source", 6_001, n_envs=7, seed=2, progress=False, workers=1)
     many, many_stats = rollout(many_actor, "Hopper-source", 6_001, n_envs=7, seed=2, progress=False, workers=3)
@@ -168,7 +169,7 @@ def test_target_collection_without_finetuning_acts_in_the_target_world(policy_di
     assert meta["kind"] == "target" and meta["task"] == "HalfCheetah-gravity-0.5" and meta["finetune_steps"] == 0
     assert meta["quality_detail"]["finetune_steps"] == 0
     # The source policy as is: its weights hash equals the hash of the shipped tensors.
-    model, _ = B.load_behaviour_policy(ROBOT, policy_dir=policy_dir)
+    model, _ = S.load_behaviour_policy(ROBOT, policy_dir=policy_dir)
     from odrl_envs.datasets.collection import _tensors_sha256
 
     assert meta["collecting_policy_sha256"] == _tensors_sha256(model)
@@ -270,9 +271,9 @@ def test_store_refuses_a_file_collected_by_another_behaviour_policy(policy_dir, 
     shutil.copytree(policy_dir, mine)
     ds = load("HalfCheetah", "source", n_transitions=1_000, policy_dir=mine, progress=False)
     assert load("HalfCheetah", "source", n_transitions=1_000, policy_dir=policy_dir)["actions"].shape == ds["actions"].shape
-    tensors = load_file(os.path.join(mine, B.WEIGHTS_FILE))
+    tensors = load_file(os.path.join(mine, S.WEIGHTS_FILE))
     tensors["log_ent_coef"] = tensors["log_ent_coef"] + 1.0
-    save_file(tensors, os.path.join(mine, B.WEIGHTS_FILE))
+    save_file(tensors, os.path.join(mine, S.WEIGHTS_FILE))
     with pytest.raises(DatasetError, match="collected by behaviour policy .* but the policy in use is .* delete the file"):
         load("HalfCheetah", "source", n_transitions=1_000, policy_dir=mine)
 
@@ -283,8 +284,8 @@ def test_a_task_with_a_shipped_target_world_policy_gets_its_medium_data_from_it(
     # explicit fine-tuning still means the source policy.
     monkeypatch.setenv("ODRL_DATA_DIR", str(tmp_path))
     task = "Hopper-gravity-0.5"
-    policy = B.shipped_target_policy(task)
-    assert policy == os.path.join(B.POLICY_DIR, "targets", task) and B.shipped_target_policy("Walker2d-gravity-0.5") is None
+    policy = S.shipped_target_policy(task)
+    assert policy == os.path.join(S.POLICY_DIR, "targets", task) and S.shipped_target_policy("Walker2d-gravity-0.5") is None
     assert os.path.basename(dataset_path(task, "target", 300)) == f"{task}_n300_target-policy_seed0.hdf5"
     assert os.path.basename(dataset_path(task, "target", 300, finetune_steps=0)) == f"{task}_n300_ft0_seed0.hdf5"
     assert os.path.basename(dataset_path("Walker2d-gravity-0.5", "target", 300)) == "Walker2d-gravity-0.5_n300_ft15000_seed0.hdf5"
@@ -294,7 +295,7 @@ def test_a_task_with_a_shipped_target_world_policy_gets_its_medium_data_from_it(
     meta = ds.metadata
     assert meta["finetune_steps"] == 0 and meta["quality"] == "medium"
     assert meta["behaviour_policy"]["env_id"] == task
-    assert meta["behaviour_sha256"] == B.file_sha256(os.path.join(policy, B.WEIGHTS_FILE))
+    assert meta["behaviour_sha256"] == S.file_sha256(os.path.join(policy, S.WEIGHTS_FILE))
     # the CLI's default writes the same file's data
     out = tmp_path / "cli.hdf5"
     assert collect.main(["target", "--task", task, "--transitions", "300", "--out", str(out)]) == 0
@@ -320,10 +321,10 @@ def test_a_task_with_a_shipped_expert_policy_gets_its_expert_data_from_it(tmp_pa
     # the 300,000-step fine-tune, and a fine-tuning asked for still means the source policy
     monkeypatch.setenv("ODRL_DATA_DIR", str(tmp_path))
     task = "Hopper-kinematic-footjnt-easy"
-    policy = B.shipped_target_policy(task, "expert")
-    assert policy == os.path.join(B.POLICY_DIR, "experts", task)
-    assert B.shipped_target_policy(task) is None and B.shipped_target_policy(task, "random") is None
-    assert B.shipped_target_policy("Hopper-gravity-0.5", "expert") is None
+    policy = S.shipped_target_policy(task, "expert")
+    assert policy == os.path.join(S.POLICY_DIR, "experts", task)
+    assert S.shipped_target_policy(task) is None and S.shipped_target_policy(task, "random") is None
+    assert S.shipped_target_policy("Hopper-gravity-0.5", "expert") is None
     assert os.path.basename(dataset_path(task, "target", 300, quality="expert")) == f"{task}_expert_n300_target-policy_seed0.hdf5"
     assert os.path.basename(dataset_path(task, "target", 300, finetune_steps=10, quality="expert")) == \
         f"{task}_expert_n300_ft10_seed0.hdf5"
@@ -336,7 +337,7 @@ def test_a_task_with_a_shipped_expert_policy_gets_its_expert_data_from_it(tmp_pa
     meta = ds.metadata
     assert meta["quality"] == "expert" and meta["finetune_steps"] == 0
     assert meta["behaviour_policy"]["env_id"] == task
-    assert meta["behaviour_sha256"] == B.file_sha256(os.path.join(policy, B.WEIGHTS_FILE))
+    assert meta["behaviour_sha256"] == S.file_sha256(os.path.join(policy, S.WEIGHTS_FILE))
     assert meta["quality_detail"]["odrl_expert_band"] == [92.0, 108.0]
     # held to the band on its 30 episodes when it was made: no note on these 300 transitions
     assert "expert band" not in capsys.readouterr().err

@@ -4,7 +4,15 @@ import h5py
 import numpy as np
 import pytest
 
-from odrl_envs.datasets import DatasetError, iter_episodes, odrl_filename, parse_odrl_filename, read_any, read_d4rl, read_odrl
+from odrl_envs.datasets import (
+    DatasetError,
+    iter_episodes,
+    odrl_filename,
+    parse_odrl_filename,
+    read_any,
+    read_d4rl,
+    read_odrl,
+)
 
 
 def chain_episodes(lengths, obs_dim, act_dim, terminal_last, seed=0, start=0.0):

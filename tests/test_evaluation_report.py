@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import odrl_envs  # noqa: F401
-from cedge_agent.report import aggregate, build_report, find_results, markdown_table
+from cedge_agent.experiments.report import aggregate, build_report, find_results, markdown_table
 from odrl_envs.evaluation import EvaluationResult, env_seed_base, evaluate, rollout_returns
 from odrl_envs.scores import normalized_score
 
@@ -157,7 +157,7 @@ def test_report_without_runs_says_what_to_do(tmp_path):
 
 
 def test_report_tables_and_plots_the_priors_model_error_curves(tmp_path):
-    from cedge_agent.report import prior_curves
+    from cedge_agent.experiments.report import prior_curves
 
     prior_dir = tmp_path / "priors" / "HalfCheetah-source-abc"
     prior_dir.mkdir(parents=True)
@@ -175,7 +175,7 @@ def test_report_tables_and_plots_the_priors_model_error_curves(tmp_path):
 
 
 def test_report_plots_learning_curves_from_training_logs(tmp_path):
-    from cedge_agent.report import build_report, learning_curves
+    from cedge_agent.experiments.report import build_report, learning_curves
 
     run = _fake_run(str(tmp_path), "iql-run", "HalfCheetah-gravity-0.5", "iql[source+target]", [[40.0]])
     os.makedirs(os.path.join(run, "iql"))
@@ -189,7 +189,7 @@ def test_report_plots_learning_curves_from_training_logs(tmp_path):
 
 def test_evaluate_cli_cuts_episodes_into_their_own_directory_and_the_report_skips_them(tmp_path, capsys):
     import evaluate
-    from cedge_agent.iql import IQL, IQLConfig, export_sb3
+    from cedge_agent.learners.iql import IQL, IQLConfig, export_sb3
 
     learner = IQL(11, 3, IQLConfig(), obs_mean=np.zeros(11), obs_std=np.ones(11), action_low=-1.0, action_high=1.0)
     run = tmp_path / "runs" / "Hopper-gravity-0.5" / "iql"
@@ -215,7 +215,7 @@ def test_evaluate_cli_cuts_episodes_into_their_own_directory_and_the_report_skip
 
 def test_evaluate_cli_keeps_another_evaluations_results_and_replaces_only_a_rerun(tmp_path, capsys):
     import evaluate
-    from cedge_agent.iql import IQL, IQLConfig, export_sb3
+    from cedge_agent.learners.iql import IQL, IQLConfig, export_sb3
 
     learner = IQL(11, 3, IQLConfig(), obs_mean=np.zeros(11), obs_std=np.ones(11), action_low=-1.0, action_high=1.0)
     model = export_sb3(learner, tmp_path / "iql" / "policy.zip")

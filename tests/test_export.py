@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from cedge_agent.iql import IQL, IQLConfig, export_sb3
+from cedge_agent.learners.iql import IQL, IQLConfig, export_sb3
 
 
 def _perturbed_learner(obs_dim: int, act_dim: int, low, high) -> IQL:
@@ -83,11 +83,11 @@ def test_zip_loads_in_fresh_process_without_project_code(tmp_path):
 
 
 def test_evaluate_policy_runs_on_zip(tmp_path):
-    import odrl_envs  # noqa: F401
     from stable_baselines3 import SAC
     from stable_baselines3.common.evaluation import evaluate_policy
-
     from stable_baselines3.common.monitor import Monitor
+
+    import odrl_envs  # noqa: F401
 
     env = Monitor(gymnasium.make("HalfCheetah-source", max_episode_steps=25))
     learner = _perturbed_learner(17, 6, env.action_space.low, env.action_space.high)

@@ -9,15 +9,15 @@ import signal
 import subprocess
 import sys
 import time
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
-from cedge_agent.grid import GridRun, expand_tasks, group_tasks, plan_phases, shared_work
-from cedge_agent.pipeline import STAGES, RunSpec, preset_config, stages_until
-from cedge_agent.report import paper_tables
-from cedge_agent.stats import iqm, mean, stratified_bootstrap_ci
+from cedge_agent.experiments.grid import GridRun, expand_tasks, group_tasks, plan_phases, shared_work
+from cedge_agent.experiments.pipeline import STAGES, stages_until
+from cedge_agent.experiments.presets import RunSpec, preset_config
+from cedge_agent.experiments.report import paper_tables
+from cedge_agent.experiments.stats import iqm, mean, stratified_bootstrap_ci
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -116,7 +116,7 @@ def test_paper_table_marks_by_printed_value_and_ties_share_a_rank():
 def test_grid_skips_only_runs_complete_with_the_same_settings(tmp_path):
     import dataclasses as dc
 
-    from cedge_agent.grid import is_complete
+    from cedge_agent.experiments.grid import is_complete
 
     run = _grid_run("Hopper-gravity-0.5", "cedge-planner")
     run = dc.replace(run, run_dir=str(tmp_path))

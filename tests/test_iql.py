@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 import torch
 
-from cedge_agent.iql import IQL, IQLConfig, train_iql
-from cedge_agent.offline_rl import MixedSampler, fit_normalizer, validate_dataset
+from cedge_agent.learners.iql import IQL, IQLConfig, train_iql
+from cedge_agent.learners.offline_rl import MixedSampler, fit_normalizer, validate_dataset
+
 
 @pytest.fixture(scope="module", autouse=True)
 def _one_thread():
@@ -165,7 +166,7 @@ def test_periodic_evaluation_in_the_target_world(tmp_path):
     import gymnasium
 
     import odrl_envs  # noqa: F401
-    from cedge_agent.offline_rl import evaluate_policy_in_env
+    from cedge_agent.learners.offline_rl import evaluate_policy_in_env
     from odrl_envs.scores import normalized_score
 
     task = "HalfCheetah-gravity-0.5"
@@ -191,7 +192,7 @@ def test_periodic_evaluation_in_the_target_world(tmp_path):
 
 def test_twin_q_members_are_the_stated_mlps():
     """Each member of the batched twin Q is exactly Linear-ReLU-Linear-ReLU-Linear with member_state."""
-    from cedge_agent.offline_rl import TwinQ
+    from cedge_agent.learners.offline_rl import TwinQ
 
     torch.manual_seed(0)
     q = TwinQ(9, 16)

@@ -12,7 +12,7 @@ SCRIPT = r"""
 import sys
 import numpy as np
 if sys.argv[1] == "keep":
-    from cedge_agent.memory import keep_freed_memory
+    from cedge_agent.runtime.memory import keep_freed_memory
     assert keep_freed_memory() and keep_freed_memory()  # idempotent
 def rss_mib():
     with open("/proc/self/statm") as f:

@@ -13,8 +13,9 @@ import pytest
 
 pytest.importorskip("minari")
 
-from odrl_envs import datasets  # noqa: E402
 from test_cedge_helpers import rollout_dataset  # noqa: E402
+
+from odrl_envs import datasets  # noqa: E402
 
 
 @pytest.fixture

@@ -75,7 +75,8 @@ def test_every_method_trains_every_stage_and_evaluates(workspace, method):
 
 @pytest.mark.parametrize("start_states", ["target", "source+target"])
 def test_synthetic_segments_start_at_the_chosen_datas_states(workspace, start_states):
-    from cedge_agent.pipeline import RunSpec, _load_datasets, resolve_config
+    from cedge_agent.experiments.pipeline import _load_datasets
+    from cedge_agent.experiments.presets import RunSpec, resolve_config
     from odrl_envs.datasets.hdf5io import read_dataset
 
     run_dir, record = _train(workspace, "cedge-policy", "--no-eval", "--set", f"synthetic.start_states={start_states}",
@@ -98,8 +99,9 @@ def test_synthetic_segments_start_at_the_chosen_datas_states(workspace, start_st
 
 
 def test_downstream_with_source_trains_iql_on_synthetic_source_and_target(workspace):
-    from cedge_agent.offline_rl import dataset_fingerprint
-    from cedge_agent.pipeline import RunSpec, _load_datasets, resolve_config
+    from cedge_agent.experiments.pipeline import _load_datasets
+    from cedge_agent.experiments.presets import RunSpec, resolve_config
+    from cedge_agent.learners.offline_rl import dataset_fingerprint
     from odrl_envs.datasets.hdf5io import read_dataset
 
     run_dir, record = _train(workspace, "cedge-policy", "--no-eval", "--set", "synthetic.downstream=synthetic+source+target",
@@ -117,7 +119,7 @@ def test_downstream_with_source_trains_iql_on_synthetic_source_and_target(worksp
 
 
 def test_a_smaller_synthetic_batch_reaches_iql_and_marks_the_label(workspace):
-    from cedge_agent.pipeline import RunSpec, resolve_config, run_label
+    from cedge_agent.experiments.presets import RunSpec, resolve_config, run_label
 
     spec = RunSpec(task=TASK, method="cedge-policy", preset="smoke")
     rows = resolve_config(spec).iql.batch_size // 4
@@ -135,7 +137,8 @@ def test_a_smaller_synthetic_batch_reaches_iql_and_marks_the_label(workspace):
 
 
 def test_a_source_target_prior_for_cedge_is_diffusers_cache_entry_and_marks_the_label(workspace):
-    from cedge_agent.pipeline import RunSpec, resolve_config, run_identity, run_label
+    from cedge_agent.experiments.pipeline import run_identity
+    from cedge_agent.experiments.presets import RunSpec, resolve_config, run_label
 
     _, diffuser = _train(workspace, "diffuser", "--no-eval", run_name="diffuser-for-prior")
     _, planner = _train(workspace, "cedge-planner", "--no-eval", "--set", "prior_data=source+target",
@@ -156,8 +159,9 @@ def test_a_source_target_prior_for_cedge_is_diffusers_cache_entry_and_marks_the_
 
 
 def test_a_planner_ranked_by_a_target_critic_trains_iql_on_the_target_data_and_marks_the_label(workspace, capsys):
-    from cedge_agent.iql import IQL
-    from cedge_agent.pipeline import RunSpec, load_agent, resolve_config, run_identity
+    from cedge_agent.experiments.pipeline import load_agent, run_identity
+    from cedge_agent.experiments.presets import RunSpec, resolve_config
+    from cedge_agent.learners.iql import IQL
 
     run_dir, record = _train(workspace, "cedge-planner", "--no-eval", "--set", "planner_rank=critic",
                              "iql.max_steps=40", run_name="planner-critic")
@@ -180,7 +184,7 @@ def test_a_planner_ranked_by_a_target_critic_trains_iql_on_the_target_data_and_m
 
 
 def test_the_cpu_preset_gives_halfcheetah_and_hopper_16_synthetic_rows_and_walker2d_the_papers_equal_batches():
-    from cedge_agent.pipeline import RunSpec, resolve_config, run_label
+    from cedge_agent.experiments.presets import RunSpec, resolve_config, run_label
 
     cheetah = RunSpec(task="HalfCheetah-gravity-2.0", method="cedge-policy", preset="cpu")
     cfg = resolve_config(cheetah)
@@ -316,7 +320,7 @@ def test_bad_input_fails_clearly_and_overwrites_nothing(workspace, capsys):
 
 
 def test_diffuser_guides_by_a_return_to_go_value_in_diffusers_form():
-    from cedge_agent.pipeline import RunSpec, resolve_config
+    from cedge_agent.experiments.presets import RunSpec, resolve_config
 
     for task, scale, stop in (("HalfCheetah-gravity-0.5", 0.001, 4), ("Hopper-gravity-0.5", 0.1, 2)):
         config = resolve_config(RunSpec(task=task, method="diffuser", preset="cpu"))
@@ -329,7 +333,7 @@ def test_diffuser_guides_by_a_return_to_go_value_in_diffusers_form():
 
 
 def test_a_busy_run_directory_refuses_a_second_writer(workspace, capsys):
-    from cedge_agent.runs import exclusive_run
+    from cedge_agent.experiments.runs import exclusive_run
 
     run_dir, record = _train(workspace, "iql", run_name="iql-busy")
     before = (run_dir / "run.json").read_bytes()
@@ -362,7 +366,7 @@ def test_cross_task_evaluation_never_overwrites_the_runs_own_results(workspace, 
     assert (run_dir / "eval" / "results.json").read_bytes() == own
     with open(run_dir / f"eval-{other}" / "results.json") as f:
         assert json.load(f)["task"] == other
-    from cedge_agent.report import find_results
+    from cedge_agent.experiments.report import find_results
 
     tasks = {r["task"] for r in find_results(str(run_dir))}
     assert tasks == {TASK, other}  # each result filed under the task it was measured on
@@ -406,7 +410,8 @@ def test_a_moved_run_reads_its_own_artifacts(workspace, tmp_path):
 def test_a_run_is_identified_by_the_config_sections_its_stages_read(tmp_path):
     """A setting of another method, a section added later, or a field added later at its default do
     not make an existing run "another run"; a setting the run's stages read still does."""
-    from cedge_agent.pipeline import PipelineConfig, run_identity
+    from cedge_agent.experiments.configs import PipelineConfig
+    from cedge_agent.experiments.pipeline import run_identity
 
     run = tmp_path / "iql"
     base = ["--task", "Hopper-gravity-0.5", "--method", "iql", "--preset", "smoke", "--run-dir", str(run),
@@ -438,7 +443,7 @@ def test_a_run_is_identified_by_the_config_sections_its_stages_read(tmp_path):
 
 
 def test_cpu_preset_filters_synthetic_data_per_robot_and_paper_keeps_the_papers_ratios():
-    from cedge_agent.pipeline import preset_config
+    from cedge_agent.experiments.presets import preset_config
 
     def ratios(preset, task):
         synthetic = preset_config(preset, task).synthetic
@@ -450,7 +455,7 @@ def test_cpu_preset_filters_synthetic_data_per_robot_and_paper_keeps_the_papers_
 
 
 def test_start_states_mark_the_policys_label_and_run_dir_only():
-    from cedge_agent.pipeline import RunSpec, resolve_config, run_label
+    from cedge_agent.experiments.presets import RunSpec, resolve_config, run_label
 
     policy = RunSpec(task="HalfCheetah-gravity-0.5", method="cedge-policy", preset="smoke")
     assert run_label(policy, resolve_config(policy, ["synthetic.start_states=noise"])) == "cedge-policy"
@@ -469,7 +474,7 @@ def test_start_states_mark_the_policys_label_and_run_dir_only():
 
 
 def test_the_cpu_preset_plans_over_a_source_target_prior_on_halfcheetah_only_and_policies_keep_the_source_prior():
-    from cedge_agent.pipeline import RunSpec, resolve_config, run_label
+    from cedge_agent.experiments.presets import RunSpec, resolve_config, run_label
 
     def prior_data(task, method, guidance="all", preset="cpu", overrides=()):
         return resolve_config(RunSpec(task=task, method=method, guidance=guidance, preset=preset), list(overrides)).prior_data
@@ -490,7 +495,7 @@ def test_the_cpu_preset_plans_over_a_source_target_prior_on_halfcheetah_only_and
 
 
 def test_the_cpu_preset_plans_hopper_without_the_dynamics_model_and_keeps_it_for_policies_and_other_robots():
-    from cedge_agent.pipeline import RunSpec, resolve_config, run_label
+    from cedge_agent.experiments.presets import RunSpec, resolve_config, run_label
 
     def resolved(task, method, preset="cpu", overrides=()):
         spec = RunSpec(task=task, method=method, preset=preset)
@@ -519,7 +524,8 @@ def test_the_cpu_preset_plans_hopper_without_the_dynamics_model_and_keeps_it_for
 
 
 def test_the_cpu_preset_ranks_hopper_plans_by_a_target_critic_and_keeps_the_papers_ranking_elsewhere():
-    from cedge_agent.pipeline import RunSpec, resolve_config, run_identity, run_label
+    from cedge_agent.experiments.pipeline import run_identity
+    from cedge_agent.experiments.presets import RunSpec, resolve_config, run_label
 
     def resolved(task, method, guidance="all", preset="cpu", overrides=()):
         spec = RunSpec(task=task, method=method, guidance=guidance, preset=preset)
@@ -544,7 +550,7 @@ def test_the_cpu_preset_ranks_hopper_plans_by_a_target_critic_and_keeps_the_pape
 
 
 def test_dynamics_pull_marks_the_label_and_run_dir_and_the_none_ablation_turns_it_off():
-    from cedge_agent.pipeline import RunSpec, resolve_config, run_label
+    from cedge_agent.experiments.presets import RunSpec, resolve_config, run_label
 
     pull = ["cedge.energy.dynamics=true", "cedge.guidance.dynamics_pull=0.5"]
     spec = RunSpec(task="HalfCheetah-gravity-0.5", method="cedge-planner", preset="cpu")

@@ -5,9 +5,9 @@ import warnings
 import pytest
 import torch
 
-from cedge_agent import precision
-from cedge_agent.config import GuidanceConfig, make_config
-from cedge_agent.pipeline import RunSpec, resolve_config
+from cedge_agent.config import GuidanceConfig
+from cedge_agent.experiments.presets import RunSpec, make_config, resolve_config
+from cedge_agent.runtime import precision
 
 
 @pytest.fixture(params=["1", "0"])
@@ -30,8 +30,8 @@ def test_the_cpu_preset_asks_for_bfloat16_only_where_it_is_native(native):
 
 
 def test_the_sampler_falls_back_to_float32_where_bfloat16_is_emulated(native):
-    from cedge_agent.diffusion import CosineSchedule
-    from cedge_agent.sampler import GuidedSampler
+    from cedge_agent.models.diffusion import CosineSchedule
+    from cedge_agent.sampling.sampler import GuidedSampler
 
     def denoise(x, k, known=None):
         return x * 0.5
@@ -71,7 +71,7 @@ def test_the_hardware_check_without_override_matches_onednn(monkeypatch):
 
 
 def test_the_quickstart_budget_follows_the_precision(native):
-    from cedge_agent.pipeline import preset_config
+    from cedge_agent.experiments.presets import preset_config
 
     qs = preset_config("quickstart", "HalfCheetah-gravity-0.5")
     want = (1_500, 1_500, 2) if native else (1_000, 1_000, 3)

@@ -13,7 +13,8 @@ import sys
 
 import pytest
 
-from cedge_agent.pipeline import METHODS, PRESETS, RunSpec, resolve_config, run_label
+from cedge_agent.experiments.configs import METHODS
+from cedge_agent.experiments.presets import PRESETS, RunSpec, resolve_config, run_label
 
 GOLDEN = os.path.join(os.path.dirname(__file__), "data", "golden_configs.json")
 TASKS = {"HalfCheetah": "HalfCheetah-gravity-0.5", "Hopper": "Hopper-gravity-0.5",

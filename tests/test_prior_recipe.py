@@ -9,12 +9,13 @@ import math
 import numpy as np
 import pytest
 import torch
-
-from cedge_agent.config import make_config
-from cedge_agent.data import SegmentDataset
-from cedge_agent.diffusion import TrajectoryPrior, lr_factor, prior_loss, train_prior
-from cedge_agent.prior_quality import PriorProbe, source_task
 from test_cedge_helpers import one_thread, rollout_dataset
+
+from cedge_agent.diagnostics.prior_quality import PriorProbe, source_task
+from cedge_agent.experiments.presets import make_config
+from cedge_agent.models.data import SegmentDataset
+from cedge_agent.models.diffusion import TrajectoryPrior, lr_factor, prior_loss
+from cedge_agent.training.prior import train_prior
 
 _threads = pytest.fixture(scope="module", autouse=True)(one_thread)
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from cedge_agent.rewards import RewardConfig, RewardModel, train_reward_model
+from cedge_agent.models.rewards import RewardConfig, RewardModel, train_reward_model
 
 
 @pytest.fixture(scope="module", autouse=True)

@@ -12,7 +12,7 @@ import pytest
 from stable_baselines3 import PPO, SAC, TD3
 
 import evaluate
-from cedge_agent.sb3_zip import UnsafeModelError, load_sb3_zip, pickle_globals
+from cedge_agent.learners.sb3_zip import UnsafeModelError, load_sb3_zip, pickle_globals
 
 
 class _TouchMarker:

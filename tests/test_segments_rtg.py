@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cedge_agent.data import SegmentDataset
+from cedge_agent.models.data import SegmentDataset
 
 
 def _episodes(lengths, ends_terminal, reward=2.0):

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from test_cedge_helpers import one_thread, smoke_planner
 
 from cedge_agent import CEDGEPlanner
-from cedge_agent.shards import ShardedSampling, receive_message, send_message, split_rows
-from test_cedge_helpers import one_thread, smoke_planner
+from cedge_agent.sampling.shards import ShardedSampling, receive_message, send_message, split_rows
 
 _threads = pytest.fixture(scope="module", autouse=True)(one_thread)
 

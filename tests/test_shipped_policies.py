@@ -12,32 +12,33 @@ import pytest
 import torch
 
 from odrl_envs.datasets import behaviour as B
+from odrl_envs.datasets import shipped as S
 from odrl_envs.envs import ROBOTS
 from odrl_envs.evaluation import rollout_returns
 from odrl_envs.scores import normalized_score
 
 
 def _info(robot: str) -> dict:
-    with open(os.path.join(B.POLICY_DIR, robot, B.INFO_FILE), encoding="utf-8") as f:
+    with open(os.path.join(S.POLICY_DIR, robot, S.INFO_FILE), encoding="utf-8") as f:
         return json.load(f)
 
 
 def test_every_robot_ships_a_policy():
-    assert B.shipped_robots() == list(ROBOTS)
+    assert S.shipped_robots() == list(ROBOTS)
 
 
 @pytest.mark.parametrize("robot", ROBOTS)
 def test_shipped_policy_record_matches_weights_and_log(robot):
     info = _info(robot)
-    weights = os.path.join(B.POLICY_DIR, robot, B.WEIGHTS_FILE)
-    assert info["sha256"] == B.file_sha256(weights)
-    assert info["command"] == B.behaviour_command(B.config_from_json(info["config"]))
+    weights = os.path.join(S.POLICY_DIR, robot, S.WEIGHTS_FILE)
+    assert info["sha256"] == S.file_sha256(weights)
+    assert info["command"] == B.behaviour_command(S.config_from_json(info["config"]))
     assert info["command"].startswith(f"python -m odrl_envs.collect behaviour --robot {robot} --seed 0")
     band = info["config"]["band_low"], info["config"]["band_high"]
     assert band[0] <= info["eval_normalized_score"] <= band[1]
     mean = float(np.mean(info["eval_returns"]))
     assert info["eval_normalized_score"] == pytest.approx(float(normalized_score(info["env_id"], mean)))
-    with open(os.path.join(B.POLICY_DIR, robot, B.LOG_FILE), newline="", encoding="utf-8") as f:
+    with open(os.path.join(S.POLICY_DIR, robot, S.LOG_FILE), newline="", encoding="utf-8") as f:
         rows = list(csv.DictReader(f))
     row = next(r for r in rows if int(float(r["timesteps"])) == info["timesteps"])
     assert float(row["eval_return_mean"]) == pytest.approx(mean)
@@ -97,8 +98,8 @@ def test_shipped_policy_reproduces_its_first_recorded_evaluation(robot):
     # exactly as themselves: the same episode twice).
     # Sampled-action evaluations are seeded per episode too, so they replay as well.
     info = _info(robot)
-    model, _ = B.load_behaviour_policy(robot)
-    config = B.config_from_json(info["config"])
+    model, _ = S.load_behaviour_policy(robot)
+    config = S.config_from_json(info["config"])
 
     def first_episode() -> float:
         return float(rollout_returns(model, info["env_id"], episodes=1, seed=10_000 + config.seed,
@@ -122,7 +123,7 @@ def test_shipped_policy_source_data_score_like_d4rl_medium(robot):
     # At D4RL's size, as its figures are (B.DATA_SCORE_TRANSITIONS): smaller samples are too noisy
     # for the band (on an AMD EPYC 50,000 transitions scored Walker2d's data 70.3, 1,000,000 62.0).
     score = B.data_score(robot)
-    assert abs(score - B.D4RL_MEDIUM_SCORES[robot]) <= B.D4RL_MEDIUM_TOLERANCE, (robot, score)
+    assert abs(score - S.D4RL_MEDIUM_SCORES[robot]) <= S.D4RL_MEDIUM_TOLERANCE, (robot, score)
 
 
 def test_the_cli_scores_policies_on_the_data_the_band_is_checked_on():
@@ -141,14 +142,14 @@ def test_policy_table_row_remeasures_the_recorded_mean_action_score():
     info = _info("HalfCheetah")
     row = B.policy_table_row("HalfCheetah", data_transitions=2_000)
     assert row["selected_by"] == "deterministic" and row["timesteps"] == info["timesteps"]
-    model, _ = B.load_behaviour_policy("HalfCheetah")
+    model, _ = S.load_behaviour_policy("HalfCheetah")
     family = _family("HalfCheetah", model)
     if family == "recorded":
         expected = float(np.mean(info["eval_returns"]))
     elif family == "amd":
         expected = AMD_HALFCHEETAH_EVAL_MEAN
     else:
-        expected = float(rollout_returns(model, info["env_id"], 5, seed=10_000 + B.config_from_json(info["config"]).seed).mean())
+        expected = float(rollout_returns(model, info["env_id"], 5, seed=10_000 + S.config_from_json(info["config"]).seed).mean())
     assert row["deterministic_return"] == pytest.approx(expected, rel=1e-9)
     assert row["deterministic_score"] == pytest.approx(float(normalized_score(info["env_id"], expected)), rel=1e-9)
     table = B.format_policy_table([row]).splitlines()
@@ -156,11 +157,11 @@ def test_policy_table_row_remeasures_the_recorded_mean_action_score():
 
 
 def _shipped_tasks(quality: str) -> list[str]:
-    folder = os.path.join(B.POLICY_DIR, B.TARGET_POLICY_FOLDERS[quality])
+    folder = os.path.join(S.POLICY_DIR, S.TARGET_POLICY_FOLDERS[quality])
     return sorted(os.listdir(folder)) if os.path.isdir(folder) else []
 
 
-TARGET_POLICIES = [(quality, task) for quality in B.TARGET_POLICY_FOLDERS for task in _shipped_tasks(quality)]
+TARGET_POLICIES = [(quality, task) for quality in S.TARGET_POLICY_FOLDERS for task in _shipped_tasks(quality)]
 
 
 def test_target_world_policies_ship_for_the_tasks_whose_fine_tuned_data_miss_the_medium_band():
@@ -177,21 +178,21 @@ def test_target_world_policies_ship_for_the_tasks_whose_fine_tuned_data_miss_the
 
 @pytest.mark.parametrize("quality, task", TARGET_POLICIES)
 def test_shipped_target_world_policy_record_matches_weights_world_and_band(quality, task):
-    path = B.shipped_target_policy(task, quality)
-    assert path == os.path.join(B.POLICY_DIR, B.TARGET_POLICY_FOLDERS[quality], task)
-    with open(os.path.join(path, B.INFO_FILE), encoding="utf-8") as f:
+    path = S.shipped_target_policy(task, quality)
+    assert path == os.path.join(S.POLICY_DIR, S.TARGET_POLICY_FOLDERS[quality], task)
+    with open(os.path.join(path, S.INFO_FILE), encoding="utf-8") as f:
         info = json.load(f)
-    config = B.config_from_json(info["config"])
-    assert info["env_id"] == config.world == task and info["sha256"] == B.file_sha256(os.path.join(path, B.WEIGHTS_FILE))
-    assert config.target_quality == quality and [config.band_low, config.band_high] == B.target_quality_band(quality)
+    config = S.config_from_json(info["config"])
+    assert info["env_id"] == config.world == task and info["sha256"] == S.file_sha256(os.path.join(path, S.WEIGHTS_FILE))
+    assert config.target_quality == quality and [config.band_low, config.band_high] == S.target_quality_band(quality)
     # the CLI's target config of that quality (at its own evaluation interval and step cap, both CLI
     # flags), trained from scratch or warm-started from the robot's shipped source policy
-    matching = {"medium": B.BehaviourConfig.matching_target_medium, "expert": B.BehaviourConfig.matching_target_expert}
+    matching = {"medium": S.BehaviourConfig.matching_target_medium, "expert": S.BehaviourConfig.matching_target_expert}
     cli = matching[quality](task, eval_every=config.eval_every, max_timesteps=config.max_timesteps)
     if config.init_sha256 is None:
         assert config == cli and info.get("warm_start") is None
     else:
-        assert config == B.warm_start_config(cli, os.path.join(B.POLICY_DIR, config.robot))
+        assert config == B.warm_start_config(cli, os.path.join(S.POLICY_DIR, config.robot))
         assert info["warm_start"]["sha256"] == config.init_sha256
     assert info["command"] == B.behaviour_command(config)
     assert config.band_low <= info["eval_normalized_score"] <= config.band_high
@@ -207,8 +208,8 @@ def test_every_shipped_policy_file_is_installed_with_the_package():
 
     cfg = configparser.ConfigParser()
     cfg.read(os.path.join(os.path.dirname(__file__), os.pardir, "setup.cfg"))
-    root = os.path.dirname(B.POLICY_DIR)
+    root = os.path.dirname(S.POLICY_DIR)
     globbed = {os.path.relpath(f, root) for pattern in cfg["options.package_data"]["odrl_envs.datasets"].split(",")
                for f in glob.glob(os.path.join(root, pattern.strip()))}
-    on_disk = {os.path.relpath(os.path.join(d, f), root) for d, _, files in os.walk(B.POLICY_DIR) for f in files}
+    on_disk = {os.path.relpath(os.path.join(d, f), root) for d, _, files in os.walk(S.POLICY_DIR) for f in files}
     assert on_disk and on_disk == globbed

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import odrl_envs  # noqa: F401
-from cedge_agent.synthetic import (
+from cedge_agent.sampling.synthetic import (
     SyntheticConfig,
     generate_synthetic,
     n_kept,
@@ -145,14 +145,14 @@ def test_start_states_must_be_a_known_choice():
 def test_smoke_generation_with_the_cedge_sampler(tmp_path):
     """A real (smoke-trained) prior + energies through sampler_fns -> generate_synthetic -> file."""
     import torch
-
-    from cedge_agent.config import make_config
-    from cedge_agent.diffusion import train_prior
-    from cedge_agent.energies import train_energies
-    from cedge_agent.rewards import RewardConfig, train_reward_model
-    from cedge_agent.synthetic import sampler_fns
-    from odrl_envs.datasets.hdf5io import read_dataset
     from test_cedge_helpers import rollout_dataset
+
+    from cedge_agent.experiments.presets import make_config
+    from cedge_agent.models.energies import train_energies
+    from cedge_agent.models.rewards import RewardConfig, train_reward_model
+    from cedge_agent.sampling.synthetic import sampler_fns
+    from cedge_agent.training.prior import train_prior
+    from odrl_envs.datasets.hdf5io import read_dataset
 
     prev = torch.get_num_threads()
     torch.set_num_threads(1)

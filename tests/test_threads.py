@@ -8,7 +8,7 @@ import time
 import pytest
 import torch
 
-from cedge_agent.threads import LoadAwareThreads, _busy_cpu_seconds
+from cedge_agent.runtime.threads import LoadAwareThreads, _busy_cpu_seconds
 
 
 def test_choice_leaves_the_cores_others_use():

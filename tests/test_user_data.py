@@ -12,10 +12,10 @@ import sys
 import h5py
 import numpy as np
 import pytest
+from test_cedge_helpers import rollout_dataset
 
 import train
 from odrl_envs.datasets import odrl_filename
-from test_cedge_helpers import rollout_dataset
 
 
 def _write_layout(path, data, with_next=True, with_timeouts=True):

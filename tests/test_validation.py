@@ -9,14 +9,16 @@ import os
 
 import pytest
 import torch
+from test_cedge_helpers import one_thread, rollout_dataset, smoke_planner
 
 import train
 from cedge_agent import CEDGEPlanner
-from cedge_agent import diffusion as diffusion_module
-from cedge_agent.diffusion import TrajectoryPrior, train_prior
-from cedge_agent.energies import train_energies
-from cedge_agent.pipeline import RunSpec, apply_overrides, resolve_config
-from test_cedge_helpers import one_thread, rollout_dataset, smoke_planner
+from cedge_agent.experiments.configs import apply_overrides
+from cedge_agent.experiments.presets import RunSpec, resolve_config
+from cedge_agent.models.diffusion import TrajectoryPrior
+from cedge_agent.models.energies import train_energies
+from cedge_agent.training import prior as prior_training
+from cedge_agent.training.prior import train_prior
 
 _threads = pytest.fixture(scope="module", autouse=True)(one_thread)
 
@@ -73,7 +75,7 @@ def test_none_overrides_an_optional_field_that_holds_a_value_and_not_a_required_
     ("td3bc", {"max_steps": 1.5}), ("bosa", {"hidden_dim": "256"}), ("mobody", {"policy_freq": 1.5}),
 ])
 def test_learner_config_files_with_wrong_types_are_refused(section, values, tmp_path):
-    from cedge_agent.pipeline import apply_config_dict
+    from cedge_agent.experiments.configs import apply_config_dict
 
     config = resolve_config(RunSpec(task="HalfCheetah-gravity-0.5", method="iql", preset="smoke"))
     with pytest.raises(ValueError, match=f"wrong type for {next(iter(values))}"):
@@ -152,7 +154,7 @@ def test_a_killed_prior_resumes_under_any_guidance_and_equals_an_uninterrupted_o
                                                                                    monkeypatch):
     d, src, cfg = saved_planner
     uninterrupted = TrajectoryPrior.load(str(d / "run" / "prior"))
-    real_loss, calls = diffusion_module.prior_loss, {"n": 0}
+    real_loss, calls = prior_training.prior_loss, {"n": 0}
 
     def killed_after_the_first_checkpoint(*args, **kwargs):
         calls["n"] += 1
@@ -160,11 +162,11 @@ def test_a_killed_prior_resumes_under_any_guidance_and_equals_an_uninterrupted_o
             raise KeyboardInterrupt  # the process dies here
         return real_loss(*args, **kwargs)
 
-    monkeypatch.setattr(diffusion_module, "prior_loss", killed_after_the_first_checkpoint)
+    monkeypatch.setattr(prior_training, "prior_loss", killed_after_the_first_checkpoint)
     with pytest.raises(KeyboardInterrupt):
         train_prior(src, cfg, str(tmp_path), progress=False)
     assert os.path.exists(tmp_path / "prior_ckpt.pt") and not os.path.exists(tmp_path / "prior" / "prior.json")
-    monkeypatch.setattr(diffusion_module, "prior_loss", real_loss)
+    monkeypatch.setattr(prior_training, "prior_loss", real_loss)
     # the next run has other guidance and energy settings: they do not change the prior, so it resumes
     other = dataclasses.replace(cfg, guidance=dataclasses.replace(cfg.guidance, n_candidates=4, guidance_scale=0.3),
                                 energy=dataclasses.replace(cfg.energy, steps=7))
@@ -205,8 +207,8 @@ def test_extreme_inputs_give_a_clear_error_or_finite_clipped_actions(saved_plann
 def test_offline_learners_refuse_empty_and_non_finite_observations():
     import numpy as np
 
-    from cedge_agent.baselines.td3bc import TD3BC
-    from cedge_agent.iql import IQL
+    from cedge_agent.learners.iql import IQL
+    from cedge_agent.learners.td3bc import TD3BC
 
     for learner in (IQL(3, 1), TD3BC(3, 1)):
         with pytest.raises(ValueError, match="batch is empty"):
@@ -240,13 +242,13 @@ def test_config_files_round_trip_overlay_the_preset_and_refuse_unknown_fields(tm
 
 def test_training_scalars_are_mirrored_to_tensorboard(tmp_path):
     pytest.importorskip("tensorboard")
+    import shutil
+
     import numpy as np
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    from cedge_agent.iql import IQLConfig, train_iql
     from test_iql import bandit
 
-    import shutil
+    from cedge_agent.learners.iql import IQLConfig, train_iql
 
     cfg = IQLConfig(hidden_dim=16, batch_size=32, max_steps=30, log_every=10, checkpoint_every=10, eval_every=0)
     train_iql([bandit(200, 0)], tmp_path, cfg, progress=False, export=False, stop_at_step=20)

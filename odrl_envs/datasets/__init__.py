@@ -11,7 +11,7 @@ next_observations (N, obs_dim) float32, terminals (N,) bool, timeouts (N,) bool)
 ``metadata`` dict. Write any such mapping with ``write_dataset(path, data, metadata)``; read it
 back, validated, with ``read_dataset(path, task=None)``.
 
-Collection (torch, SB3) is imported on first use, so reading files needs only numpy and h5py.
+Minari support is imported on first use (the optional `minari` extra).
 """
 
 from odrl_envs.datasets.episodes import episode_bounds, iter_episodes

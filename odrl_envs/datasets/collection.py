@@ -34,7 +34,17 @@ from tqdm.auto import tqdm
 import odrl_envs  # noqa: F401  (registers the worlds)
 from odrl_envs.datasets.episodes import episode_bounds
 from odrl_envs.datasets.hdf5io import Dataset, episode_returns
+from odrl_envs.datasets.shipped import (
+    POLICY_DIR,
+    WEIGHTS_FILE,
+    file_sha256,
+    load_behaviour_policy,
+    policy_tensors,
+    target_quality_band,
+)
 from odrl_envs.envs import MAX_EPISODE_STEPS, ROBOTS
+from odrl_envs.scores import normalized_score
+from odrl_envs.tasks import resolve_task_id, robot_of
 
 # One target must take <= 10 minutes on 2 cores. SB3 SAC runs at about 50 steps/s on these
 # cores with nothing else running and ~37 steps/s next to two background trainings (measured),
@@ -58,16 +68,6 @@ def default_finetune_steps(quality: str) -> int:
     """SAC steps of the source policy in the target world before collecting `quality` data when the
     request names none (random data have no policy)."""
     return {"random": 0, "expert": EXPERT_FINETUNE_STEPS}.get(quality, DEFAULT_FINETUNE_STEPS)
-
-
-def robot_of(task: str) -> str:
-    """Robot name of a task id (canonical or ODRL spelling)."""
-    from odrl_envs.tasks import resolve_task_id
-
-    robot = resolve_task_id(task).split("-")[0]
-    if robot not in ROBOTS:
-        raise ValueError(f"task {task!r} does not belong to one of {', '.join(ROBOTS)}")
-    return robot
 
 
 class BatchedActor:
@@ -371,8 +371,6 @@ def _run_in_workers(policy, env_id, n_envs, steps, seed, workers, bar) -> list[d
 
 
 def _return_metadata(task: str, arrays: dict[str, np.ndarray], stats: dict[str, Any]) -> dict[str, Any]:
-    from odrl_envs.scores import normalized_score
-
     returns, over = stats["returns"], "episodes ended by the world"
     if len(returns) == 0:
         returns, over = episode_returns(arrays), "episodes cut at the transition budget (none ended)"
@@ -399,15 +397,12 @@ def _quality(info: dict) -> str:
 def _target_band(quality: str, score: float | None) -> dict[str, Any]:
     """ODRL's `quality` ("medium": a third of the way from random to expert; "expert": near the
     expert return) as a band of the data's normalized score, and whether the data lie in it."""
-    from odrl_envs.datasets.behaviour import target_quality_band
 
     band = target_quality_band(quality)
     return {f"odrl_{quality}_band": band, f"in_odrl_{quality}_band": score is not None and band[0] <= score <= band[1]}
 
 
 def _policy_identity(info: dict, policy_dir: str) -> dict[str, Any]:
-    from odrl_envs.datasets.behaviour import WEIGHTS_FILE, file_sha256
-
     weights = os.path.join(policy_dir, WEIGHTS_FILE)
     return {
         "behaviour_policy": {
@@ -429,15 +424,11 @@ def software_versions() -> dict[str, str]:
 
     import mujoco
 
-    import odrl_envs
-
     return {"mujoco": mujoco.__version__, "gymnasium": gymnasium.__version__, "numpy": np.__version__,
             "torch": torch.__version__, "odrl_envs": odrl_envs.__version__, "python": platform.python_version()}
 
 
 def _resolve_policy_dir(robot: str, policy_dir: str | None) -> str:
-    from odrl_envs.datasets.behaviour import POLICY_DIR
-
     return policy_dir or os.path.join(POLICY_DIR, robot)
 
 
@@ -457,7 +448,6 @@ def collect_source(
     :class:`Dataset` (kind ``source``) whose metadata records the policy's identity and sha256
     and the settings.
     """
-    from odrl_envs.datasets.behaviour import load_behaviour_policy
 
     robot = robot if robot in ROBOTS else robot_of(robot)
     task = f"{robot}-source"
@@ -506,8 +496,6 @@ def _collect_random(task: str, n_transitions: int, seed: int, n_envs: int, progr
 
 
 def _tensors_sha256(model) -> str:
-    from odrl_envs.datasets.behaviour import policy_tensors
-
     h = hashlib.sha256()
     for key, tensor in sorted(policy_tensors(model).items()):
         h.update(key.encode())
@@ -578,8 +566,6 @@ def collect_target(
     holds whole episodes as ODRL's does. ``workers`` as in :func:`collect_source`.
     Returns an unsaved :class:`Dataset` (kind ``target``).
     """
-    from odrl_envs.datasets.behaviour import load_behaviour_policy
-    from odrl_envs.tasks import resolve_task_id
 
     task = resolve_task_id(task)
     robot = robot_of(task)

@@ -41,8 +41,11 @@ from typing import Any
 import h5py
 import numpy as np
 
+import odrl_envs
 from odrl_envs.atomic import atomic_write
 from odrl_envs.datasets.episodes import episode_bounds
+from odrl_envs.scores import normalized_score
+from odrl_envs.tasks import resolve_task_id
 
 FORMAT_VERSION = 1
 KINDS = ("source", "target", "synthetic")
@@ -104,7 +107,6 @@ def task_dims(task: str) -> tuple[int, int]:
     import gymnasium
 
     import odrl_envs  # noqa: F401  (registers the worlds)
-    from odrl_envs.tasks import resolve_task_id
 
     try:
         env_id = resolve_task_id(task)
@@ -185,8 +187,6 @@ def validate_arrays(data: Mapping[str, Any], task: str | None = None, source: st
 
 
 def _package_version() -> str:
-    import odrl_envs
-
     return odrl_envs.__version__
 
 
@@ -219,8 +219,6 @@ def complete_metadata(arrays: Mapping[str, np.ndarray], metadata: Mapping[str, A
     meta["n_transitions"] = int(len(arrays["rewards"]))
     meta["n_episodes"] = int(len(returns))
     if "return_mean" not in meta:
-        from odrl_envs.scores import normalized_score
-
         meta["return_mean"] = float(returns.mean())
         meta["return_std"] = float(returns.std())
         try:

@@ -30,6 +30,8 @@ import numpy as np
 
 from odrl_envs.datasets.episodes import episode_bounds
 from odrl_envs.datasets.hdf5io import Dataset, DatasetError, content_sha256, validate_arrays
+from odrl_envs.scores import reference_scores
+from odrl_envs.tasks import resolve_task_id
 
 SCHEME = "minari://"
 
@@ -44,7 +46,6 @@ def _minari():
 
 def minari_id(task: str, quality: str = "medium", version: int = 0) -> str:
     """``HalfCheetah-gravity-0.5`` -> ``odrl/halfcheetah-gravity-0_5/medium-v0`` (Minari ids hold no dot)."""
-    from odrl_envs.tasks import resolve_task_id
 
     env_name = resolve_task_id(task).lower().replace(".", "_")
     if not re.fullmatch(r"[a-z0-9_]+", quality):
@@ -58,8 +59,6 @@ def portable_env_spec(task: str):
 
     import gymnasium
 
-    from odrl_envs.tasks import resolve_task_id
-
     task = resolve_task_id(task)
     return dataclasses.replace(gymnasium.spec(task), entry_point="odrl_envs.envs:make_task_env", kwargs={"task": task})
 
@@ -69,8 +68,6 @@ def to_minari(dataset: Dataset, dataset_id: str | None = None, *, quality: str |
     """Write ``dataset`` as a local Minari dataset (id from :func:`minari_id` unless given)."""
     minari = _minari()
     from minari.data_collector import EpisodeBuffer
-
-    from odrl_envs.scores import reference_scores
 
     md = dict(dataset.metadata)
     task = md.get("task")

@@ -27,7 +27,9 @@ import h5py
 import numpy as np
 
 from odrl_envs.datasets.hdf5io import ARRAY_KEYS, Dataset, DatasetError, read_attrs, read_dataset, validate_arrays
+from odrl_envs.datasets.shipped import file_sha256
 from odrl_envs.envs import MAX_EPISODE_STEPS, ROBOTS
+from odrl_envs.tasks import resolve_task_id, robot_of
 
 ANT_LIVE_DIMS = 27
 ANT_V3_DIMS = 111
@@ -42,7 +44,6 @@ def parse_odrl_filename(path: str) -> tuple[str, str]:
     The name is ``{env}_{level}_{quality}`` with ``env`` the ODRL task name whose ``-`` became
     ``_`` (spec section 4). Raises ``ValueError`` for a name that does not follow it.
     """
-    from odrl_envs.tasks import resolve_task_id
 
     stem = os.path.basename(path)
     stem = stem[: -len(".hdf5")] if stem.endswith(".hdf5") else stem
@@ -63,7 +64,6 @@ def parse_odrl_filename(path: str) -> tuple[str, str]:
 
 def odrl_filename(task: str, quality: str = "medium") -> str:
     """The ODRL file name of ``task``'s target data, e.g. ``ant_friction_0.5_expert.hdf5``."""
-    from odrl_envs.tasks import resolve_task_id
 
     if quality not in QUALITIES:
         raise ValueError(f"quality {quality!r} is not one of {', '.join(QUALITIES)}")
@@ -150,7 +150,6 @@ def read_d4rl_layout(path: str, task: str | None = None, kind: str = "source", o
     with 111 columns is also recognised as Ant by its width). Returns a validated :class:`Dataset`
     whose metadata records ``origin``, the source file and what was inferred.
     """
-    from odrl_envs.datasets.behaviour import file_sha256
 
     if not os.path.exists(path):
         raise FileNotFoundError(f"no dataset file at {path}")
@@ -177,7 +176,7 @@ def read_d4rl_layout(path: str, task: str | None = None, kind: str = "source", o
     next_obs = np.asarray(raw["next_observations"]) if "next_observations" in raw else None
     notes: dict[str, Any] = {}
 
-    is_ant = (task is not None and task.split("-")[0].lower() == "ant") or obs.shape[1] == ANT_V3_DIMS
+    is_ant = (task is not None and robot_of(task) == "Ant") or obs.shape[1] == ANT_V3_DIMS
     if is_ant and obs.shape[1] == ANT_V3_DIMS:
         obs = _drop_ant_contacts(obs, "observations", path)
         if next_obs is not None:
@@ -257,7 +256,7 @@ def read_d4rl(path: str, task: str | None = None) -> Dataset:
         named = task  # not named like a D4RL file: the caller's task is all there is to go by
     if task is None:
         task = named
-    elif task.split("-")[0] != named.split("-")[0]:
+    elif robot_of(task) != robot_of(named):
         raise DatasetError(f"{path}: a D4RL file of {named.split('-')[0]} (by its name), not of {task}'s robot")
     return read_d4rl_layout(path, task=task, kind="source", origin="d4rl")
 

@@ -9,7 +9,7 @@ Files live in the data directory: ``$ODRL_DATA_DIR`` if set, else the user cache
 
 Target qualities other than medium add their name after the task (``{Task}_expert_n{N}_...``).
 A task's default medium target data come from its shipped target-world medium policy where one
-ships (:func:`~odrl_envs.datasets.behaviour.shipped_target_policy`: tasks where the fine-tuned
+ships (:func:`~odrl_envs.datasets.shipped.shipped_target_policy`: tasks where the fine-tuned
 source policy misses ODRL's medium band), else from the source policy fine-tuned
 ``DEFAULT_FINETUNE_STEPS`` there; its default expert data likewise from its shipped expert policy
 where one ships, else from the source policy fine-tuned ``EXPERT_FINETUNE_STEPS``. An explicit
@@ -27,7 +27,21 @@ import os
 import sys
 from typing import Any
 
+from odrl_envs.atomic import check_writable_dir
+from odrl_envs.datasets.collection import (
+    DEFAULT_SOURCE_ENVS,
+    TARGET_QUALITIES,
+    collect_source,
+    collect_target,
+    default_finetune_steps,
+    robot_of,
+)
 from odrl_envs.datasets.hdf5io import Dataset, DatasetError, read_dataset, write_dataset
+from odrl_envs.datasets.minari_io import from_minari
+from odrl_envs.datasets.readers import read_any
+from odrl_envs.datasets.shipped import POLICY_DIR, WEIGHTS_FILE, file_sha256, shipped_target_policy, target_quality_band
+from odrl_envs.envs import ROBOTS
+from odrl_envs.tasks import resolve_task_id
 
 DEFAULT_SOURCE_TRANSITIONS = 1_000_000
 DEFAULT_TARGET_TRANSITIONS = 5_000
@@ -44,11 +58,6 @@ def data_dir() -> str:
 
 
 def _canonical(task: str, kind: str) -> str:
-    from odrl_envs.datasets.collection import robot_of
-    from odrl_envs.tasks import resolve_task_id
-
-    from odrl_envs.envs import ROBOTS
-
     if kind not in ("source", "target"):
         raise ValueError(f"kind {kind!r} is not 'source' or 'target'")
     if task in ROBOTS:  # a bare robot name stands for its source world
@@ -78,7 +87,6 @@ def dataset_path(
     For ``kind="source"`` any task of a robot maps to that robot's source data. A target quality
     other than medium adds its name (medium files keep the names they always had).
     """
-    from odrl_envs.datasets.collection import default_finetune_steps
 
     name = _canonical(task, kind)
     root = root or data_dir()
@@ -99,7 +107,6 @@ def default_target_policy(task: str, quality: str = "medium", finetune_steps: in
     or expert) when the request leaves the policy and the fine-tuning to the store, else None."""
     if finetune_steps is not None or policy_dir is not None:
         return None
-    from odrl_envs.datasets.behaviour import shipped_target_policy
 
     return shipped_target_policy(task, quality)
 
@@ -158,16 +165,11 @@ def load(
     """
     name = _canonical(task, kind)
     if path is not None and os.fspath(path).startswith("minari://"):
-        from odrl_envs.datasets.minari_io import from_minari
-
         return from_minari(os.fspath(path), task=name)
     if path is not None:
-        from odrl_envs.datasets.readers import read_any
-
         return read_any(os.fspath(path), task=name)
 
     n = int(n_transitions if n_transitions is not None else (DEFAULT_SOURCE_TRANSITIONS if kind == "source" else DEFAULT_TARGET_TRANSITIONS))
-    from odrl_envs.datasets.collection import TARGET_QUALITIES, default_finetune_steps
 
     if quality not in TARGET_QUALITIES:
         raise ValueError(f"target quality {quality!r} unknown; expected one of {', '.join(TARGET_QUALITIES)}")
@@ -195,7 +197,6 @@ def load(
     command = _command(name, kind, n, seed, None if target_policy else ft) + ("" if quality == "medium" else f" --quality {quality}")
     if not build:
         raise FileNotFoundError(f"no {kind} dataset for {name} at {file}; build it with `{command}` or pass build=True")
-    from odrl_envs.atomic import check_writable_dir
 
     check_writable_dir(os.path.dirname(file), "the data directory",
                        "set ODRL_DATA_DIR to a writable directory (collecting would be lost on the first write)")
@@ -219,8 +220,6 @@ def _check_behaviour_policy(ds: Dataset, file: str, task: str, policy_dir: str |
     made_by = ds.metadata.get("behaviour_sha256")
     if made_by is None:  # uniform-random data, or a file from before policies were recorded
         return
-    from odrl_envs.datasets.behaviour import POLICY_DIR, WEIGHTS_FILE, file_sha256
-    from odrl_envs.datasets.collection import robot_of
 
     weights = os.path.join(policy_dir or os.path.join(POLICY_DIR, robot_of(task)), WEIGHTS_FILE)
     if not os.path.exists(weights):
@@ -237,12 +236,8 @@ def _build(name: str, kind: str, n: int, seed: int, ft: int | None, file: str, p
            progress: bool, quality: str = "medium") -> Dataset:
     print(f"odrl_envs: building the {kind} dataset of {name} ({n} transitions, seed {seed}) -> {file}", file=sys.stderr)
     if kind == "source":
-        from odrl_envs.datasets.collection import DEFAULT_SOURCE_ENVS, collect_source
-
         ds = collect_source(name, n, seed=seed, n_envs=DEFAULT_SOURCE_ENVS, policy_dir=policy_dir, progress=progress)
     else:
-        from odrl_envs.datasets.collection import collect_target
-
         ds = collect_target(name, n, finetune_steps=ft, seed=seed, policy_dir=policy_dir, progress=progress,
                             quality=quality)
         note = target_quality_note(ds.metadata)
@@ -256,8 +251,6 @@ def target_quality_note(meta: dict) -> str | None:
     """What to tell the user when target data miss the quality they were asked for (None: they meet
     it), with the way out. A target-world policy was held to its band on 30 episodes when it was
     made, so its data are not judged by their few episodes; fine-tuned data only have these."""
-    from odrl_envs.datasets.behaviour import POLICY_DIR, target_quality_band
-    from odrl_envs.datasets.collection import robot_of
 
     task, detail, quality = meta["task"], meta.get("quality_detail", {}), meta.get("quality")
     if quality == "expert":

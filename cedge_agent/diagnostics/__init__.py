@@ -1,0 +1,1 @@
+"""Yardsticks for generated data: a prior's physical error against the true simulator."""

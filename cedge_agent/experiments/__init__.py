@@ -1,0 +1,1 @@
+"""Runs of the pipeline: presets, stages, run records, grids on Ray, reports and their statistics."""

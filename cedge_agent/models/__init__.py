@@ -1,0 +1,1 @@
+"""The learned pieces: networks, segments and their normalizer, the diffusion prior, the energies, the reward model."""

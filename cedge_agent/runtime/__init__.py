@@ -1,0 +1,1 @@
+"""Host tuning, not method: float types by hardware, thread counts, allocator settings."""

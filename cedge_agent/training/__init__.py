@@ -1,0 +1,1 @@
+"""Training loops that need more than their model: the prior's, with its model-error checks."""
