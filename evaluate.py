@@ -5,7 +5,8 @@
     python evaluate.py --model policy.zip --task HalfCheetah-gravity-0.5 --episodes 10 --seeds 0 1 2
     python evaluate.py --model RUN/planner --task Walker2d-gravity-0.5 --episodes 5 --seeds 0 --processes 2
     python evaluate.py --model RUN/planner --task Hopper-gravity-0.5 --episodes 5 --seeds 0 --max-episode-steps 300
-    python evaluate.py report runs/            # markdown table + plot of every evaluated run
+    python evaluate.py record RUN_DIR          # its compact record, under results/
+    python evaluate.py report results/ --out docs --readme README.md   # docs/results.md and the README table
 
 A model is any Stable-Baselines3 zip (SAC, TD3, DDPG, PPO, A2C) or a CEDGE planner directory.
 Results (returns and ODRL-normalized scores per seed and episode) go to JSON and CSV.
@@ -19,6 +20,7 @@ import os
 import sys
 
 from cedge_agent.experiments.pipeline import agent_stage_of, check_agent_fits, check_device, load_agent
+from cedge_agent.experiments.records import make_record, read_records, write_record
 from cedge_agent.experiments.report import build_report
 from cedge_agent.experiments.runs import absolute_outputs, exclusive_run, read_record
 from cedge_agent.runtime.memory import keep_freed_memory
@@ -101,9 +103,16 @@ def _results_dir_name(args, other_task: str | None) -> str:
 
 
 def _report(args) -> int:
-    md, png = build_report(args.runs_dir, args.out)
+    records = bool(read_records(args.runs_dir)) if os.path.isdir(args.runs_dir) else False
+    md, png = build_report(args.runs_dir, args.out, name="results.md" if records else "report.md", readme=args.readme)
     print(open(md, encoding="utf-8").read())
     print(f"wrote {md} and {png}")
+    return 0
+
+
+def _record(args) -> int:
+    for run_dir in args.run_dirs:
+        print(f"wrote {write_record(args.to, make_record(run_dir))}")
     return 0
 
 
@@ -112,9 +121,17 @@ def main(argv=None) -> int:
     if argv and argv[0] == "report":
         p = argparse.ArgumentParser(prog="evaluate.py report", description="aggregate evaluated runs")
         p.add_argument("runs_dir")
-        p.add_argument("--out", default=None, help="where report.md and report.png go (default RUNS_DIR)")
+        p.add_argument("--out", default=None, help="where the markdown and plots go (default RUNS_DIR; run "
+                       "records: results.md, else report.md)")
+        p.add_argument("--readme", default=None, metavar="README.md", help="also fill this file's results block")
         args = p.parse_args(argv[1:])
         handler = _report
+    elif argv and argv[0] == "record":
+        p = argparse.ArgumentParser(prog="evaluate.py record", description="a compact record of an evaluated run")
+        p.add_argument("run_dirs", nargs="+", metavar="RUN_DIR")
+        p.add_argument("--to", default="results", help="the records' root (default results/)")
+        args = p.parse_args(argv[1:])
+        handler = _record
     else:
         p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
                                     formatter_class=argparse.RawDescriptionHelpFormatter)

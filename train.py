@@ -50,8 +50,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", nargs="*", default=[], metavar="SECTION.FIELD=VALUE", help="config overrides")
     p.add_argument("--no-eval", action="store_true", help="stop after training (evaluate later with evaluate.py)")
     p.add_argument("--threads", type=cli_int(1, 512), default=None,
-                   help="torch CPU threads (default 1: these small networks ran several times slower with 2 "
-                        "threads on a 2-core machine that had other work; --quickstart: every core)")
+                   help="torch CPU threads (default 1: these small networks slow down on more threads where "
+                        "other work shares the cores; --quickstart: every core)")
     p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
     p.add_argument("--quickstart", action="store_true",
                    help="the main job: HalfCheetah-gravity-0.5, CEDGE-Planner and CEDGE-Policy, quickstart preset")

@@ -20,9 +20,9 @@ import gymnasium
 import torch
 
 import odrl_envs  # noqa: F401
-from odrl_envs.datasets import behaviour as B
 from odrl_envs.datasets import shipped as S
 from odrl_envs.datasets.collection import DEFAULT_FINETUNE_STEPS, BatchedActor, finetune, rollout
+from odrl_envs.tasks import ROBOTS
 
 
 def policy_for(robot: str):
@@ -53,7 +53,7 @@ def _env_only_rate(robot: str, n_envs: int, n: int) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--robots", nargs="+", default=list(B.ROBOTS))
+    parser.add_argument("--robots", nargs="+", default=list(ROBOTS))
     parser.add_argument("--n-envs", nargs="+", type=int, default=[16])
     parser.add_argument("--workers", nargs="+", type=int, default=[1, 2])
     parser.add_argument("--transitions", type=int, default=60_000)

@@ -104,7 +104,7 @@ def bf16_fidelity(steps: int) -> dict[str, float]:
     packed = learners["float32"].pack_transitions(data)
     sampler = MixedSampler([packed], [512], 0)
     batches = [sampler.sample() for _ in range(steps)]
-    for dtype, learner in learners.items():
+    for learner in learners.values():
         for b in batches:
             learner.update(b)
     test = packed[torch.randperm(len(packed), generator=torch.Generator().manual_seed(1))[:4096]]

@@ -135,10 +135,8 @@ class EnergyConfig:
     dynamics: bool = False
     dynamics_hidden: int = 512  # three hidden layers
     dynamics_batch_size: int = 256  # source transitions per step (and target ones, unless set below)
-    # target transitions per step; 0: a source dynamics model (E4 and the pull read its source head).
-    # On the states the prior generates (benchmarks/dynamics_probe.py, the dev tasks) a source model
-    # predicts the target world better than a target head does (HalfCheetah-gravity-0.5 0.166 against
-    # 0.199), yet the policies trained on its samples were worse (docs/RESULTS.md)
+    # target transitions per step; 0: a source dynamics model (E4 and the pull read its source head),
+    # not the default: policies trained on its samples were worse than on a target head's
     dynamics_target_batch_size: int | None = None
     dynamics_standardize: bool = False  # learn the one-step change standardized per dimension
     dynamics_lr: float | None = None  # its own Adam group: this lr, no weight decay, warm-up + cosine
@@ -212,10 +210,10 @@ class GuidanceConfig:
     ``dynamics_pull`` (alpha, needs energies trained with ``energy.dynamics``) acts at every step
     on the clean estimate, after the terms above: x0~[t+1, s] += alpha (f(x0~[t]) - x0~[t+1, s]),
     the x0-form gradient step of sum_t ||s'_t - f(s_t, a_t)||^2 / 2 with the target dynamics model
-    f held fixed (no gradient through its inputs: through them the step is ill-conditioned and,
-    measured, raises the energy it descends). It corrects the prior's own physics error as well as
+    f held fixed (no gradient through its inputs: through them the step is ill-conditioned and
+    raises the energy it descends). It corrects the prior's own physics error as well as
     the source-target shift, which E1 (a density ratio) cannot; 0 = off (the paper's guidance). The
-    score form's clip is relative to the score computed from the pulled estimate (as tuned).
+    score form's clip is relative to the score computed from the pulled estimate.
     """
 
     use_domain: bool = True
@@ -233,10 +231,8 @@ class GuidanceConfig:
     # The reverse-sampling temperature: scales the initial noise tau_T and the noise of every
     # reverse step (1 = the prior's own distribution; lower = more typical samples).
     temperature: float = 0.5
-    # E3's gradient reaches the actions only (False) or also the states (True). Measured on
-    # HalfCheetah-gravity-0.5 (benchmarks/guidance_sweep.py): through the states it drags them to
-    # where the behaviour policy is most peaked, off the data manifold (target-dynamics RMSE of
-    # generated transitions 2.8 vs 0.72 unguided); on the actions only it stays at 0.74-0.82.
+    # E3's gradient reaches the actions only (False) or also the states (True); False by default:
+    # through the states it drags them off the data manifold, to where the policy peaks (docs/design.md)
     policy_state_grad: bool = False
     n_candidates: int = 64
     dtype: Literal["float32", "bfloat16"] = "float32"  # autocast dtype of the networks
@@ -289,7 +285,7 @@ class CEDGEConfig:
         return json.dumps(self.to_dict(), sort_keys=True)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "CEDGEConfig":
+    def from_dict(cls, d: dict[str, Any]) -> CEDGEConfig:
         return cls(
             robot=d["robot"],
             preset=d["preset"],

@@ -13,7 +13,7 @@ Exceptions, reported per transition as ``exact = False``:
 
 The solver's warm start (the previous step's accelerations) is not in the observation either;
 it changes results only at the constraint solver's tolerance (measured: <= 1e-9 on HalfCheetah
-and Ant trajectories, see tests/test_dynamics.py).
+and Ant trajectories, see tests/odrl_envs/test_envs_dynamics.py).
 
 Example::
 

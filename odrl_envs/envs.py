@@ -20,8 +20,9 @@ from __future__ import annotations
 import os
 import tempfile
 import warnings
-from functools import lru_cache
-from typing import Any, Mapping
+from collections.abc import Mapping
+from functools import cache
+from typing import Any
 
 import gymnasium
 import numpy as np
@@ -145,7 +146,7 @@ class AntODRLObservation(gymnasium.ObservationWrapper):
         return np.concatenate([observation, np.zeros(ANT_ODRL_OBS_DIM - observation.shape[0])])
 
 
-@lru_cache(maxsize=None)
+@cache
 def _env_class(robot: str):
     module, name = SOURCE_ENTRY_POINTS[robot].split(":")
     return getattr(__import__(module, fromlist=[name]), name)

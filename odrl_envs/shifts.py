@@ -22,8 +22,8 @@ import hashlib
 import math
 import os
 import xml.etree.ElementTree as ET
-from functools import lru_cache
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
+from functools import cache, lru_cache
 
 import gymnasium
 
@@ -47,7 +47,7 @@ def base_xml_path(robot: str) -> str:
     return os.path.join(ASSETS_DIR, BASE_XML_FILES[check_robot(robot)])
 
 
-@lru_cache(maxsize=None)
+@cache
 def base_xml_text(robot: str) -> str:
     """The text of gymnasium's XML for `robot` (read once per process)."""
     with open(base_xml_path(robot), encoding="utf-8") as f:

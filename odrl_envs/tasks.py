@@ -25,9 +25,9 @@ import difflib
 import math
 import sys
 import types
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from functools import lru_cache
-from typing import Iterable, Mapping
 
 ROBOTS: tuple[str, ...] = ("HalfCheetah", "Hopper", "Walker2d", "Ant")
 KINDS: tuple[str, ...] = ("source", "gravity", "friction", "kinematic", "morph")
@@ -119,7 +119,7 @@ class Shift:
     kinematic: tuple[tuple[str, float], ...] = ()
     morph: tuple[tuple[str, str], ...] = ()
 
-    def validate(self, robot: str) -> "Shift":
+    def validate(self, robot: str) -> Shift:
         """Raise ValueError naming the valid values if this shift does not fit `robot`."""
         robot = check_robot(robot)
         if self.gravity is not None:

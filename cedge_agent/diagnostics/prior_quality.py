@@ -39,7 +39,7 @@ class PriorProbe:
     seed: int = 0
 
     @classmethod
-    def from_dataset(cls, data: SegmentDataset, task: str, n: int = 256, seed: int = 0) -> "PriorProbe":
+    def from_dataset(cls, data: SegmentDataset, task: str, n: int = 256, seed: int = 0) -> PriorProbe:
         if n < 1:
             raise ValueError(f"model_error_states must be >= 1, got {n}")
         gen = torch.Generator(device=data.device)

@@ -92,14 +92,12 @@ class PipelineConfig:
     planner_replan_every: int = 1
     # What CEDGE's prior trains on: "source" (the paper's: one prior per robot, every target steered
     # at sampling time) or "source+target" (one prior per target, as the Diffuser baseline's, which
-    # always trains on both: on HalfCheetah-friction-0.1 Diffuser planned at 24.1 on such a prior where
-    # every planner on the source prior stayed near 9.4; docs/RESULTS.md, stop 39).
+    # always trains on both; it lets a planner reach targets guidance alone misses, docs/design.md).
     prior_data: str = "source"
     # How a planner chooses among its candidates: "return" (the paper's: the lowest return energy)
     # or "critic" (the highest min(Q1, Q2)(s, a_0) of IQL trained on the target data with the `iql`
-    # section, in the run's critic/: on Hopper-gravity-0.5 the return-ranked planners fall within
-    # about 200 steps, where ranked by that critic the planner scored 29.4 (21.2 at evaluation seed 1)
-    # against 12.2; the cpu preset ranks Hopper's planners so, CPU_PLANNER_RANK; docs/RESULTS.md, stops 43-44).
+    # section, in the run's critic/; the cpu preset ranks Hopper's planners so, CPU_PLANNER_RANK:
+    # there return-ranked planners fall early, see docs/design.md).
     planner_rank: str = "return"
 
     def __post_init__(self) -> None:

@@ -62,7 +62,7 @@ def _read(name: str) -> dict:
 PRESETS: tuple[str, ...] = tuple(sorted(f[:-5] for f in os.listdir(PRESET_DIR) if f.endswith(".toml") and f[:-5] != BASE))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def preset_file(name: str) -> dict:
     """The parsed TOML of a preset (or of ``base``)."""
     if name != BASE and name not in PRESETS:

@@ -77,8 +77,8 @@ class IQLConfig(LearnerConfig):
     action_clip_eps: float = 1e-5  # squashed dataset actions are clipped to +-(1 - eps) for atanh
     obs_std_min: float = 1e-3  # guard for (near-)constant observation dimensions
     matmul_dtype: str = "float32"  # "bfloat16": autocast matmuls (CPU AMX / GPU); see benchmarks
-    # torch.compile the loss computation (forward + backward fused by inductor; ~20-30 s of compile
-    # once, then ~1.4x faster on CPU). Falls back to eager with a warning if compilation fails.
+    # torch.compile the loss computation (forward + backward fused by inductor: seconds of compile
+    # once, then faster updates; docs/performance.md). Falls back to eager with a warning if it fails.
     compile: bool = False
     eval_every: int = 10_000  # steps between evaluations (0: never)
     eval_episodes: int = 10

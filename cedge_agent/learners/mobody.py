@@ -17,7 +17,7 @@ export (an SB3 TD3 zip: the policy is deterministic).
               lambda = alpha / mean|Q_1|, w = B softmax(z_i / q_temperature) over the target rows,
               z the batch-standardized Q_1(s_i, a_i): behaviour cloning toward the target actions
               with high target Q. (With raw Q, a few hundred in locomotion, the softmax puts all
-              weight on one row and the BC term vanishes: HalfCheetah-gravity-0.5 then scored -2.4.)
+              weight on one row and the BC term vanishes.)
 
 Where the papers leave details open (written down here): the model is deterministic (no
 ensemble, no uncertainty penalty); the rewards of rollouts come from the model's target reward
@@ -65,8 +65,8 @@ class MOBODYConfig(LearnerConfig):
     rollout_horizon: int = 3
     rollout_noise: float = 0.1
     rollout_buffer: int = 100_000
-    # Safeguards against a critic that exploits the model (a deterministic model without them
-    # diverged: critic loss 0.7 -> 56 as rollouts accumulated, HalfCheetah-gravity-0.5 scored 2.4):
+    # Safeguards against a critic that exploits the model (without them a deterministic model's
+    # critic diverges as rollouts accumulate):
     # a rollout ends where the model leaves the data's box (per normalized dimension, the data's
     # range widened by support_margin of it on each side; < 0: no check); model rewards are clipped
     # to the data's range and TD targets to [r_min, r_max] / (1 - gamma) (clip_targets).

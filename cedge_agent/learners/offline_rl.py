@@ -249,7 +249,7 @@ class OfflineLearner:
     def _build(self) -> None:
         raise NotImplementedError
 
-    def prepare(self, sampler: "MixedSampler") -> None:
+    def prepare(self, sampler: MixedSampler) -> None:
         """Called by the run loop before every update with the sampler that feeds it: a learner that
         caches a per-row quantity in its packed data (BOSA's support mask) fills it here."""
 

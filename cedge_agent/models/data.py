@@ -58,7 +58,7 @@ class GaussianNormalizer:
             raise ValueError("normalizer: mean/std must be finite and std > 0")
 
     @classmethod
-    def fit(cls, x: np.ndarray | torch.Tensor, min_std: float = 1e-6) -> "GaussianNormalizer":
+    def fit(cls, x: np.ndarray | torch.Tensor, min_std: float = 1e-6) -> GaussianNormalizer:
         """Fit on (N, dim) data."""
         x = torch.as_tensor(np.asarray(x), dtype=torch.float64)
         mean = x.mean(0)
@@ -70,7 +70,7 @@ class GaussianNormalizer:
     def dim(self) -> int:
         return int(self.mean.shape[0])
 
-    def to(self, device: str | torch.device) -> "GaussianNormalizer":
+    def to(self, device: str | torch.device) -> GaussianNormalizer:
         return GaussianNormalizer(self.mean.to(device), self.std.to(device))
 
     def normalize(self, x: torch.Tensor) -> torch.Tensor:
@@ -85,7 +85,7 @@ class GaussianNormalizer:
         return {"mean": self.mean.clone(), "std": self.std.clone()}
 
     @classmethod
-    def from_state_dict(cls, d: Mapping[str, torch.Tensor]) -> "GaussianNormalizer":
+    def from_state_dict(cls, d: Mapping[str, torch.Tensor]) -> GaussianNormalizer:
         return cls(d["mean"].float().cpu(), d["std"].float().cpu())
 
 

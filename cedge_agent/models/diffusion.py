@@ -152,7 +152,7 @@ class TrajectoryPrior(nn.Module):
         return h
 
     @classmethod
-    def load(cls, directory: str, device: str | torch.device = "cpu") -> "TrajectoryPrior":
+    def load(cls, directory: str, device: str | torch.device = "cpu") -> TrajectoryPrior:
         meta = load_json(os.path.join(directory, PRIOR_JSON))
         if meta.get("kind") != "cedge-prior":
             raise ValueError(f"{directory}: not a CEDGE prior (kind={meta.get('kind')!r})")

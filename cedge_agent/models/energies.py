@@ -259,7 +259,7 @@ class EnergySet(nn.Module):
         return h
 
     @classmethod
-    def load(cls, directory: str, prior: TrajectoryPrior, device: str | torch.device = "cpu") -> "EnergySet":
+    def load(cls, directory: str, prior: TrajectoryPrior, device: str | torch.device = "cpu") -> EnergySet:
         """Load energies and check they were trained against ``prior`` (content hash and sizes)."""
         meta = load_json(os.path.join(directory, ENERGY_JSON))
         if meta.get("kind") != "cedge-energies":
@@ -419,8 +419,8 @@ def train_energies(
         es.dynamics.fit_delta(src.obs, src.next_obs)
     dyn_group = es.dynamics is not None and ec.dynamics_lr is not None
     tb = ec.dynamics_batch_size if ec.dynamics_target_batch_size is None else ec.dynamics_target_batch_size
-    # fused Adam: one kernel over the ~120 parameter tensors (1.3 ms per step against 8.6 for the
-    # per-tensor loop on this CPU); the same update up to rounding
+    # fused Adam: one kernel over the ~120 parameter tensors, several times faster than the
+    # per-tensor loop; the same update up to rounding
     fused = {"fused": True} if device.type in ("cpu", "cuda") else {}
     if dyn_group:  # its own learning rate, no weight decay, warm-up + cosine: a regression trained to precision
         dyn_ids = {id(p) for p in es.dynamics.parameters()}

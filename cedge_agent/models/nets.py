@@ -78,18 +78,16 @@ def _linear_blc(x: torch.Tensor, w: torch.Tensor, bias: torch.Tensor | None) -> 
 
 
 # rows x length x input channels from which torch's float32 CPU convolution beats the matmul form
-# (benchmarks/bench_conv.py on an AVX-512 CPU: Walker2d's levels 1.4-2.6x faster at 64-640 rows; below
-# it, HalfCheetah's 64 candidates at L = 4, the matmul form is faster; single layers on an AVX2 CPU
-# agree: 64 x 32 x 64 -> 32 took 4.7 against 7.1 ms)
+# (benchmarks/bench_conv.py; docs/performance.md)
 NATIVE_CONV_MIN_WORK = 16_384
 
 
 def conv_path(x: torch.Tensor, c_in: int, kernel: int) -> str:
     """Which kernel :class:`TemporalConv` runs on ``x`` (B, L, C_in): "im2col" or "conv1d".
 
-    torch's convolution where it is measured faster: on CPU in float32, when no tap is dropped
+    torch's convolution where it is the faster kernel: on CPU in float32, when no tap is dropped
     (L > kernel // 2) and the input is large enough. bfloat16 on CPU (the matmul form is as fast or
-    faster there: oneDNN's bfloat16 convolution is not), float64 and GPUs (not measured) keep the
+    faster there: oneDNN's bfloat16 convolution is not), float64 and GPUs (not benchmarked) keep the
     matmul form, as does every 1x1 convolution (a plain matmul).
     """
     b, length = x.shape[0], x.shape[1]
@@ -184,8 +182,8 @@ def _group_mean(t: torch.Tensor, groups: int) -> torch.Tensor:
     """Mean of (B, L, C) float32/64 over each group's (L, C / groups) entries -> (B, 1, G, 1).
 
     Summed over L first (a contiguous reduction, vectorized across C), then over each group's
-    channels: 2-9x faster than a matmul with a 0/1 group indicator on an AVX-512 CPU (640 x 32 x 32:
-    0.09 against 0.78 ms), whose 8-column output wastes the matmul kernel.
+    channels: faster than a matmul with a 0/1 group indicator, whose 8-column output wastes the
+    matmul kernel.
     """
     b, length, c = t.shape
     cg = c // groups
@@ -197,10 +195,8 @@ def _mish_and_grad(y: torch.Tensor, need_grad: bool) -> tuple[torch.Tensor, torc
 
     With p = 1 + e^y, tanh(log p) = 1 - 2 r where r = 1 / (p^2 + 1), and d tanh(log p) / dy =
     4 p (p - 1) r^2. The exp, log1p and tanh of the direct form (and a sigmoid for the gradient)
-    cost more on CPU (measured on an AVX-512 CPU, 1 thread, 640 x 32 x 32: forward 3.1 -> 1.1 ms,
-    with the gradient 9.2 -> 8.6 ms; at 64 x 32 x 32 0.30 -> 0.12 and 0.37 -> 0.18 ms). y is
-    clamped at 20 inside the exp (r underflows to 0 there, so t = 1 and the derivative's term
-    vanishes, as in the limit); aten::mish is a scalar loop on CPU.
+    cost more on CPU. y is clamped at 20 inside the exp (r underflows to 0 there, so t = 1 and the
+    derivative's term vanishes, as in the limit); aten::mish is a scalar loop on CPU.
     """
     p = y.clamp_max(20.0).exp_().add_(1.0)
     r = (p * p).add_(1.0).reciprocal_()
@@ -263,7 +259,7 @@ def group_norm_mish(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, g
     """Mish(GroupNorm(x)) for (B, L, C) x; float32 output (statistics in float32 under autocast).
 
     Equals ``F.mish(F.group_norm(x.transpose(1, 2), ...).transpose(1, 2))`` to float32 rounding
-    (tests/test_cedge_models.py), forward and backward, at a fraction of the elementwise work.
+    (tests/cedge_agent/models/test_cedge_models.py), forward and backward, at a fraction of the elementwise work.
     """
     if x.shape[-1] % groups:
         raise ValueError(f"channels {x.shape[-1]} not divisible by GroupNorm groups {groups}")

@@ -245,7 +245,7 @@ def train_reward_model(
             state = {"config": json.dumps(dataclasses.asdict(config)), "n": n, "data_sha256": data_sha, "step": step,
                      "model": model.state_dict(), "optimizer": optimizer.state_dict(),
                      "generator": generator.get_state()}
-            atomic_write(ckpt, lambda tmp: torch.save(state, tmp))
+            atomic_write(ckpt, lambda tmp: torch.save(state, tmp))  # noqa: B023  (called at once)
     bar.close()
     if run is not None:
         log.close()

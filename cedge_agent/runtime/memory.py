@@ -3,12 +3,9 @@
 PyTorch's CPU tensors come from malloc. glibc serves large blocks with mmap and trims the heap's
 top, so memory that a planner decision or a training step frees goes back to the kernel, and the
 next one faults it in again, page by page. On a virtual machine that reports free pages to its
-host (virtio-balloon free page reporting) that memory is taken away within seconds, and faulting
-it back costs about 3 s per GiB: measured on this project's 2-core VM (benchmarks/bench_memory.py),
-touching a freed 512 MiB block again took 0.07 s at once and 1.40 s five seconds later (kept: 0.03
-and 0.04). In one process, Walker2d planner decisions (10 envs x 64 candidates) 5 s apart took 8.69
-s with glibc's defaults and 7.98 s with freed memory kept; back to back, as in an evaluation, the
-same (7.75 and 7.98: malloc reuses the blocks before the host takes them).
+host (virtio-balloon free page reporting) that memory is taken away within seconds and is slow to
+fault back, so decisions spaced seconds apart pay for it; back to back they do not, as malloc
+reuses the blocks first (docs/performance.md).
 
 :func:`keep_freed_memory` raises glibc's mmap and trim thresholds once per process, so freed blocks
 stay in malloc's free lists and are reused; the process keeps its peak heap. Elsewhere (not glibc)

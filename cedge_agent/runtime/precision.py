@@ -1,11 +1,10 @@
 """Which float type a device multiplies in fast: bfloat16 where the hardware has it, float32 elsewhere.
 
 The cpu preset's large bfloat16 batches pay off on CPUs with AMX or AVX-512 (oneDNN's bfloat16
-kernels) and on GPUs. On a CPU with AVX2 only, bfloat16 matmuls are emulated: measured on an
-AVX2-only 2-core EPYC, 4-7 GFLOP/s against float32's 60-80 (10-20x slower), so a preset that asked
-for bfloat16 there would turn a 20-minute prior into hours. Presets therefore pick the dtype per
-device with :func:`preset_dtype`, and the sampler (a speed knob only: bfloat16 and float32 first
-actions differ by about 0.003) computes in float32 where bfloat16 is emulated.
+kernels) and on GPUs. On a CPU with AVX2 only, bfloat16 matmuls are emulated and many times
+slower than float32 (docs/performance.md). Presets therefore pick the dtype per device with
+:func:`preset_dtype`, and the sampler (a speed knob only: bfloat16 and float32 first actions differ
+by rounding) computes in float32 where bfloat16 is emulated.
 
 ``CEDGE_NATIVE_BF16=1`` or ``=0`` overrides the hardware check (for tests, or a CPU the check
 misjudges).
@@ -22,7 +21,7 @@ import torch
 ENV_OVERRIDE = "CEDGE_NATIVE_BF16"
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _cpu_native_bfloat16() -> bool:
     try:  # oneDNN's own check: AVX-512 (BW/VL/DQ) or newer, which includes AVX512-BF16 and AMX
         return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
@@ -50,7 +49,7 @@ def preset_dtype(device: str | torch.device = "cpu") -> str:
     return "bfloat16" if native_bfloat16(device) else "float32"
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _warn_once(what: str, device: str) -> None:
     warnings.warn(f"{what}: bfloat16 is emulated on this {device} (no AVX-512/AMX), about 10x slower than float32; "
                   f"computing in float32 instead (set {ENV_OVERRIDE}=1 to force bfloat16)", RuntimeWarning, stacklevel=3)

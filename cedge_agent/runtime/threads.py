@@ -2,9 +2,7 @@
 
 On a machine whose cores are shared with other busy processes, an intra-op thread pool as wide as
 the machine stalls: each parallel region waits for the thread that the scheduler parked behind the
-other process. Measured on this project's 2-core CPU (HalfCheetah, 10 envs x 64 candidates,
-benchmarks/bench_sampler.py --load): 13.3 env-decisions/s on 2 threads idle, 1.2 on 2 threads
-beside one busy process, 7.9 on 1 thread beside it.
+other process, so one thread fewer per busy core runs faster than the full pool.
 
 :class:`LoadAwareThreads` measures, during each burst, how many cores OTHER processes kept busy
 (Linux ``/proc/stat`` minus this process's own CPU time) and runs the next burst on the caller's
@@ -71,8 +69,7 @@ class LoadAwareThreads:
         """Take one burst's measurement of the cores other processes kept busy.
 
         A rise is taken at once (one burst on every core beside a busy process costs several
-        normal ones: Walker2d, 1 env, 0.65 s idle against about 5 s), a fall at half weight (one
-        short burst's tick counts are coarse)."""
+        normal ones), a fall at half weight (one short burst's tick counts are coarse)."""
         m = max(0.0, float(others_busy))
         self.others_busy = m if m > self.others_busy else 0.5 * (self.others_busy + m)
 

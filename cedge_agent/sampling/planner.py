@@ -66,8 +66,8 @@ class CEDGEPlanner:
         seed: seed of the planner's generator.
         replan_every: actions executed from each plan before the next one (1: replan every step).
         processes: P > 1 splits each decision's rows over P single-thread processes on CPU (this
-            one and P - 1 workers it starts; cedge_agent.sampling.shards). On this project's 2-core CPU no
-            faster than P threads (docs/RESULTS.md, stop 30). Actions match P = 1's to rounding.
+            one and P - 1 workers it starts; cedge_agent.sampling.shards). No faster than P threads
+            on small machines (docs/performance.md). Actions match P = 1's to rounding.
         critic: an IQL learner (cedge_agent.learners.iql.IQL) whose critic ranks the candidates by Q(s, a_0)
             instead of the return energy; None: the paper's ranking.
     """
@@ -273,7 +273,7 @@ class CEDGEPlanner:
     @classmethod
     def load(cls, path: str, device: str | torch.device = "cpu", prior: TrajectoryPrior | str | None = None,
              observation_space: spaces.Space | None = None, guidance: GuidanceConfig | None = None,
-             processes: int = 1) -> "CEDGEPlanner":
+             processes: int = 1) -> CEDGEPlanner:
         """Load a saved planner. ``prior`` (object or directory) replaces the stored prior: the energies
         must have been trained against it. ``observation_space`` (e.g. ``env.observation_space``) is
         checked against the planner's observation size. ``guidance`` overrides the stored one.

@@ -87,7 +87,7 @@ class GuidedSampler:
     def __init__(self, denoise: DenoiseFn, schedule: CosineSchedule, horizon: int, obs_dim: int, act_dim: int,
                  energies: Mapping[str, tuple[float, EnergyFn]] | None = None,
                  guidance: GuidanceConfig | None = None, device: str | torch.device = "cpu",
-                 dynamics: "torch.nn.Module | None" = None) -> None:
+                 dynamics: torch.nn.Module | None = None) -> None:
         self.denoise = denoise
         self.guidance = guidance or GuidanceConfig()
         if self.guidance.dtype not in ("float32", "bfloat16"):
@@ -134,7 +134,7 @@ class GuidedSampler:
         if g.compile:
             # freezing: the networks' weights become constants of the compiled step, so their bf16
             # casts and layout changes happen once at compile time and linear layers run on
-            # prepacked oneDNN weights (1.6x per decision, HalfCheetah 1 env; benchmarks/bench_sampler.py).
+            # prepacked oneDNN weights (faster decisions; benchmarks/bench_sampler.py).
             # A sampler therefore never sees later weight updates: build a new one after training.
             self._step_fn = torch.compile(self._step, dynamic=False)
             self._coef_t = {k: torch.tensor(c, device=self.device) for k, c in self._coef.items()}
@@ -145,8 +145,8 @@ class GuidedSampler:
         return self._step_fn is not None
 
     @classmethod
-    def from_models(cls, prior: TrajectoryPrior, energies: "torch.nn.Module | None" = None,
-                    guidance: GuidanceConfig | None = None) -> "GuidedSampler":
+    def from_models(cls, prior: TrajectoryPrior, energies: torch.nn.Module | None = None,
+                    guidance: GuidanceConfig | None = None) -> GuidedSampler:
         """Sampler for a trained prior and (optionally) an EnergySet; checks they belong together."""
         g = guidance or GuidanceConfig()
         terms: dict[str, tuple[float, EnergyFn]] = {}
@@ -270,8 +270,8 @@ class GuidedSampler:
         sample eagerly from then on. ``key``: :meth:`_graph_key` of the call's batch and guide flag.
 
         A graph that has already run for the same key skips dynamo's guard evaluation (about 1,300
-        guards over the networks' modules and parameters, ~0.5 ms per step: a tenth of a HalfCheetah
-        1-env decision). Only the guards that tell the cached graphs apart run; the key holds
+        guards over the networks' modules and parameters: a noticeable share of a small decision).
+        Only the guards that tell the cached graphs apart run; the key holds
         everything else those guards check that can change here, so a new key runs every guard and
         recompiles as before.
         """

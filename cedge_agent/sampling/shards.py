@@ -1,11 +1,9 @@
 """A planner's sampler calls split across processes: each of P single-thread processes samples a
 contiguous share of the rows (envs x candidates).
 
-Processes synchronise once per decision, threads at the end of every kernel. Measured on this
-project's 2-core AMD VM (benchmarks/bench_sampler.py --processes 2, docs/RESULTS.md stop 30):
-no faster than two threads when idle (HalfCheetah 6.53 / 22.76, Walker2d 1.73 / 3.20
-env-decisions/s with 1 / 10 envs) and 0.39-0.69 of idle speed beside a busy process, so planners
-default to one process; the option stays for machines where threads scale worse.
+Processes synchronise once per decision, threads at the end of every kernel. Planners default
+to one process: process shards are no faster than threads on small machines (docs/performance.md);
+the option stays for machines where threads scale worse.
 
 Every process draws the noise of the whole call from a copy of the caller's generator and keeps
 its own rows (``GuidedSampler.sample(shard=...)``), so the shards make up the samples of one

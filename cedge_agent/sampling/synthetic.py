@@ -453,7 +453,7 @@ def sampler_fns(
     action_low: float | np.ndarray = -1.0, action_high: float | np.ndarray = 1.0, first_stage: str = "domain",
     start_states: np.ndarray | None = None,
 ) -> SamplerFns:
-    """Wrap a trained `TrajectoryPrior` and `EnergySet` (issue 4) for generation.
+    """Wrap a trained `TrajectoryPrior` and `EnergySet` for generation.
 
     Without ``start_states`` sampling is unconditioned (no first-state inpainting): every segment
     starts from Gaussian noise at the guidance temperature, guided by the enabled energy terms of
@@ -480,7 +480,7 @@ def sampler_fns(
     low = torch.as_tensor(np.broadcast_to(np.asarray(action_low, np.float32), (prior.act_dim,)).copy(), device=prior.device)
     high = torch.as_tensor(np.broadcast_to(np.asarray(action_high, np.float32), (prior.act_dim,)).copy(), device=prior.device)
 
-    def to_env(x: "torch.Tensor") -> tuple[np.ndarray, np.ndarray]:
+    def to_env(x: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
         obs = norm.unnormalize(x[..., :od]).cpu().numpy().astype(np.float32)
         act = torch.maximum(torch.minimum(x[..., od:].float(), high), low).cpu().numpy().astype(np.float32)
         return obs, act

@@ -345,13 +345,9 @@ def behaviour_command(config: BehaviourConfig) -> str:
 
 
 # How a policy's data score is measured: the source data at D4RL's size (1,000,000 transitions, the
-# size its medium-v2 figures are of and the default preset's; the store's 16 envs, seed 0). A
-# collection's score averages its complete episodes, and the one each env leaves unfinished at the
-# budget is more often a long (good) one: with 16 envs and 20,000 transitions (1,250 steps per env)
-# Walker2d's data scored 46.6 where 200,000 scored 63.3. Smaller collections are too noisy for an
-# 8-point band: Walker2d's and Ant's episode scores have a standard deviation of ~35 points, so on an
-# AMD EPYC 50,000 (4 envs) / 200,000 / 1,000,000 transitions scored Walker2d's data 70.3 / 61.1 / 62.0
-# and Ant's 88.7 / 89.1 / 87.2.
+# size its medium-v2 figures are of and the default preset's; the store's 16 envs, seed 0). Smaller
+# collections score low (the episode each env leaves unfinished, more often a long one, is not
+# averaged) and are too noisy for an 8-point band.
 DATA_SCORE_TRANSITIONS = 1_000_000
 DATA_SCORE_ENVS = 16
 

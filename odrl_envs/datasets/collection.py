@@ -24,7 +24,8 @@ import os
 import signal
 import sys
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import gymnasium
 import numpy as np
@@ -46,9 +47,7 @@ from odrl_envs.envs import MAX_EPISODE_STEPS, ROBOTS
 from odrl_envs.scores import normalized_score
 from odrl_envs.tasks import resolve_task_id, robot_of
 
-# One target must take <= 10 minutes on 2 cores. SB3 SAC runs at about 50 steps/s on these
-# cores with nothing else running and ~37 steps/s next to two background trainings (measured),
-# so 15,000 steps take 5-7 minutes; the 5,000-transition collection adds seconds.
+# Enough to reach the medium band while one target's fine-tuning stays within minutes on 2 cores.
 DEFAULT_FINETUNE_STEPS = 15_000
 # ODRL's target qualities (its --tartype): random = uniform actions; medium = a policy at about a
 # third of the target's expert return (the source's medium policy, fine-tuned briefly there);

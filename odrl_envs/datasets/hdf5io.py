@@ -35,7 +35,7 @@ import hashlib
 import json
 import os
 from collections.abc import Iterator, Mapping
-from functools import lru_cache
+from functools import cache
 from typing import Any
 
 import h5py
@@ -97,7 +97,7 @@ class Dataset(Mapping):
 # task dimensions
 
 
-@lru_cache(maxsize=None)
+@cache
 def task_dims(task: str) -> tuple[int, int]:
     """(obs_dim, act_dim) of a task's env in this package's default observation layout.
 

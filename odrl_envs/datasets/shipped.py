@@ -79,7 +79,7 @@ class BehaviourConfig:
             raise ValueError(f"eval_actions {self.eval_actions!r} is not one of {', '.join(EVAL_ACTIONS)}")
 
     @classmethod
-    def matching_d4rl(cls, robot: str, **overrides) -> "BehaviourConfig":
+    def matching_d4rl(cls, robot: str, **overrides) -> BehaviourConfig:
         """A config whose policy's *data* score like D4RL's medium-v2 dataset of `robot`.
 
         Evaluations score DATA_EVAL_EPISODES episodes of sampled actions (the data), the band is the dataset's
@@ -95,7 +95,7 @@ class BehaviourConfig:
         return cls(robot=robot, **{**fields, **overrides})
 
     @classmethod
-    def matching_target_medium(cls, task: str, **overrides) -> "BehaviourConfig":
+    def matching_target_medium(cls, task: str, **overrides) -> BehaviourConfig:
         """A config whose policy, trained in the target world `task`, collects ODRL-medium target
         data: evaluations score DATA_EVAL_EPISODES episodes of sampled actions there, normalized
         with the task's own reference returns, and stop at TARGET_MEDIUM_SCORE (+- the same
@@ -103,13 +103,13 @@ class BehaviourConfig:
         return cls._matching_target(task, "medium", **overrides)
 
     @classmethod
-    def matching_target_expert(cls, task: str, **overrides) -> "BehaviourConfig":
+    def matching_target_expert(cls, task: str, **overrides) -> BehaviourConfig:
         """As :meth:`matching_target_medium`, for ODRL's expert target quality: training stops at the
         first evaluation in [TARGET_EXPERT_SCORE, band top] (band: +- the same tolerance)."""
         return cls._matching_target(task, "expert", **overrides)
 
     @classmethod
-    def _matching_target(cls, task: str, quality: str, **overrides) -> "BehaviourConfig":
+    def _matching_target(cls, task: str, quality: str, **overrides) -> BehaviourConfig:
         task = resolve_task_id(task)
         low, high = target_quality_band(quality)
         fields = {"eval_actions": "stochastic", "eval_episodes": DATA_EVAL_EPISODES, "eval_every": DATA_EVAL_EVERY,
@@ -136,7 +136,7 @@ EVAL_ACTIONS = ("deterministic", "stochastic")
 D4RL_MEDIUM_SCORES = {"HalfCheetah": 40.7, "Hopper": 44.3, "Walker2d": 62.1, "Ant": 80.3}
 D4RL_MEDIUM_TOLERANCE = 8.0
 # Episodes per sampled-action evaluation: Walker2d's returns spread so widely (falls) that a
-# 10-episode mean picked a policy scoring 61 whose data score 41 (200,000 transitions).
+# 10-episode mean misjudges the score of the data a policy collects.
 DATA_EVAL_EPISODES = 30
 # SAC steps between those evaluations (the CLI's --eval-every changes it, down to MIN_EVAL_EVERY).
 DATA_EVAL_EVERY = 10_000
