@@ -2,7 +2,7 @@
 
     python benchmarks/bench_generation.py [--segments 1024 --repeats 2 --threads 1]
 
-Paper architecture (issue 4): HalfCheetah H = 4, channels 32/128/256; Walker2d H = 32,
+Paper architecture: HalfCheetah H = 4, channels 32/128/256; Walker2d H = 32,
 channels 32/64/128/256; T = 20 steps, all three energies guiding. Weights are freshly initialised
 (speed does not depend on training). One segment gives H - 1 transitions, so H = 32 yields ~10x
 more transitions per segment than H = 4. Background jobs on the same cores lower the figures.
