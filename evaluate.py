@@ -20,8 +20,8 @@ import os
 import sys
 
 from cedge_agent.experiments.pipeline import agent_stage_of, check_agent_fits, check_device, load_agent
-from cedge_agent.experiments.records import make_record, read_records, write_record
-from cedge_agent.experiments.report import build_report
+from cedge_agent.experiments.records import make_record, write_record
+from cedge_agent.experiments.report import build_report, holds_runs
 from cedge_agent.experiments.runs import absolute_outputs, exclusive_run, read_record
 from cedge_agent.runtime.memory import keep_freed_memory
 from cedge_agent.validation import cli_int
@@ -103,7 +103,7 @@ def _results_dir_name(args, other_task: str | None) -> str:
 
 
 def _report(args) -> int:
-    records = bool(read_records(args.runs_dir)) if os.path.isdir(args.runs_dir) else False
+    records = os.path.isdir(args.runs_dir) and not holds_runs(args.runs_dir)
     md, png = build_report(args.runs_dir, args.out, name="results.md" if records else "report.md", readme=args.readme)
     print(open(md, encoding="utf-8").read())
     print(f"wrote {md} and {png}")

@@ -14,6 +14,7 @@ import os
 import platform
 import shlex
 import subprocess
+import sys
 
 import torch
 
@@ -128,7 +129,11 @@ def read_records(root: str) -> list[dict]:
             if not name.endswith(".json"):
                 continue
             path = os.path.join(dirpath, name)
-            data = load_json(path)
+            try:
+                data = load_json(path)
+            except (OSError, ValueError) as exc:
+                print(f"report: skipping {path}: {exc}", file=sys.stderr)
+                continue
             if not is_record(data):
                 continue
             ev = data["evaluation"]

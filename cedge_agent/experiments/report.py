@@ -29,9 +29,7 @@ def find_results(runs_dir: str) -> list[dict]:
     else each run directory's results JSON joined with its run record."""
     if not os.path.isdir(runs_dir):
         raise FileNotFoundError(f"runs directory {runs_dir!r} does not exist")
-    found = read_records(runs_dir)
-    if found:
-        return sorted(found, key=lambda r: (r["task"], r["method"], r["run_dir"]))
+    found = []
     for root, _dirs, files in os.walk(runs_dir):
         name = os.path.basename(root)
         # eval/: the run's own task; eval-TASK/: a cross-task evaluation, filed under its own task
@@ -63,7 +61,15 @@ def find_results(runs_dir: str) -> list[dict]:
                 "synthetic_quality": record.get("synthetic_quality"),
             }
         )
+    if not found and not holds_runs(runs_dir):
+        found = read_records(runs_dir)
     return sorted(found, key=lambda r: (r["task"], r["method"], r["run_dir"]))
+
+
+def holds_runs(runs_dir: str) -> bool:
+    """Whether ``runs_dir`` holds run directories (a ``run.json`` or evaluation results below it),
+    rather than compact run records."""
+    return any("run.json" in files or "results.json" in files for _root, _dirs, files in os.walk(runs_dir))
 
 
 def _method_name(record: dict, results: dict, run_dir: str) -> str:
