@@ -22,9 +22,10 @@ import sys
 from cedge_agent.experiments.pipeline import agent_stage_of, check_agent_fits, check_device, load_agent
 from cedge_agent.experiments.records import make_record, write_record
 from cedge_agent.experiments.report import build_report, holds_runs
-from cedge_agent.experiments.runs import absolute_outputs, exclusive_run, read_record
+from cedge_agent.experiments.runs import absolute_outputs, exclusive_run, read_record, shared_run
 from cedge_agent.runtime.memory import keep_freed_memory
-from cedge_agent.validation import cli_int
+from cedge_agent.validation import cli_error_line, cli_int
+from odrl_envs.atomic import check_can_write_dir, check_no_symlinks
 from odrl_envs.evaluation import check_replaces_only_a_rerun, evaluate, evaluation_identity
 from odrl_envs.tasks import resolve_task_id
 
@@ -63,13 +64,23 @@ def _evaluate(args) -> int:
         out_dir = args.out or os.path.join(os.path.dirname(os.path.abspath(args.model)), _results_dir_name(args, None))
     if os.path.exists(out_dir) and not os.path.isdir(out_dir):
         raise ValueError(f"--out {out_dir} is a file; results go to a directory (results.json, results.csv)")
-    agent = load_agent(model_path, device=device, processes=args.processes)
-    try:
-        check_agent_fits(agent, task, cross_task=args.cross_task)
-        # a read-only run (a shared or committed one, results going to --out) is evaluated without its lock
-        lockable = run_dir is not None and os.access(run_dir, os.W_OK)
-        with exclusive_run(run_dir, "evaluate.py") if lockable else contextlib.nullcontext():
-            check_replaces_only_a_rerun(out_dir, _evaluation_of(args, task), overwrite=args.overwrite)
+    # results into the run make this a writer of it; into a directory of their own, a reader beside others
+    into_run = run_dir is not None and _within(out_dir, run_dir)
+    if into_run:
+        check_no_symlinks(out_dir, run_dir)  # a linked eval/ would carry the results out of the run
+    # before the agent loads and hours of episodes run: the results must have somewhere to go
+    check_can_write_dir(out_dir, "--out", "pass --out a writable directory")
+    if run_dir is None:
+        hold = contextlib.nullcontext()
+    elif into_run:
+        hold = exclusive_run(run_dir, "evaluate.py", fix="wait for it to finish, or pass --out DIR to evaluate beside it")
+    else:
+        hold = shared_run(run_dir, "evaluate.py")
+    with hold:
+        check_replaces_only_a_rerun(out_dir, _evaluation_of(args, task), overwrite=args.overwrite)
+        agent = load_agent(model_path, device=device, processes=args.processes)
+        try:
+            check_agent_fits(agent, task, cross_task=args.cross_task)
             cut = {"max_episode_steps": args.max_episode_steps} if args.max_episode_steps else None
             result = evaluate(agent, task, episodes=args.episodes, seeds=args.seeds, n_envs=args.n_envs,
                               deterministic=not args.stochastic, env_kwargs=cut)
@@ -79,9 +90,9 @@ def _evaluate(args) -> int:
             if args.processes > 1:
                 result.extra["processes"] = args.processes  # actions match one process's to rounding only
             json_path, csv_path = result.save(out_dir)
-    finally:
-        if hasattr(agent, "close"):
-            agent.close()  # a planner's worker processes, also when the evaluation is refused or fails
+        finally:
+            if hasattr(agent, "close"):
+                agent.close()  # a planner's worker processes, also when the evaluation is refused or fails
     for seed, scores in zip(result.seeds, result.normalized_scores):
         print(f"seed {seed}: normalized score {sum(scores) / len(scores):.1f} over {len(scores)} episodes")
     print(f"{result.task}: {result.mean_score:.1f} ± {result.std_score:.1f} (std over seeds); wrote {json_path} and {csv_path}")
@@ -89,6 +100,15 @@ def _evaluate(args) -> int:
         print(f"episodes cut at {args.max_episode_steps} steps: each score counts only the reward of those steps, "
               "so it is not comparable with full episodes (on tasks whose reward per step is positive, a lower bound)")
     return 0
+
+
+def _within(path: str, directory: str) -> bool:
+    """Whether ``path`` is ``directory`` or below it, by its name or by where its links lead."""
+    for p, d in ((os.path.abspath(path), os.path.abspath(directory)),
+                 (os.path.realpath(path), os.path.realpath(directory))):
+        if os.path.commonpath([p, d]) == d:
+            return True
+    return False
 
 
 def _evaluation_of(args, task: str) -> dict:
@@ -159,9 +179,12 @@ def main(argv=None) -> int:
         handler = _evaluate
     try:
         return handler(args)
+    except KeyboardInterrupt:  # results are written atomically: nothing half-written is left to look whole
+        print("evaluate.py: interrupted before its results were complete; every file written is whole, rerun to "
+              "evaluate again", file=sys.stderr)
+        return 130
     except (ValueError, KeyError, OSError, FloatingPointError) as exc:  # OSError: busy run, unwritable, disk full
-        msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
-        print(f"evaluate.py: error: {msg}", file=sys.stderr)
+        print(f"evaluate.py: error: {cli_error_line(exc)}", file=sys.stderr)
         return 2
 
 

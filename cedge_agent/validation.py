@@ -10,11 +10,13 @@ file cannot make a loader allocate gigabytes.
 from __future__ import annotations
 
 import dataclasses
+import errno
 import math
 from collections.abc import Callable
 from typing import Any
 
 from odrl_envs.argtypes import cli_int  # noqa: F401  (re-exported for train.py / evaluate.py)
+from odrl_envs.atomic import DiskFullError
 
 Rule = Callable[[Any], "str | None"]  # the problem with a value, or None
 
@@ -99,3 +101,9 @@ def check_fields(obj: Any, rules: dict[str, Rule]) -> None:
     if problems:
         raise ValueError(f"{name}: " + "; ".join(problems))
 
+
+def cli_error_line(exc: BaseException) -> str:
+    """The one line a CLI prints for an error: a disk-full one names the file, a KeyError its message."""
+    if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT) and not isinstance(exc, DiskFullError):
+        return f"no space left on device: {exc.filename or '(the disk being written)'}; free some space and rerun"
+    return exc.args[0] if isinstance(exc, KeyError) and exc.args else str(exc)

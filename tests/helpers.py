@@ -78,3 +78,20 @@ def smoke_planner(run_dir: str):
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # the repository's root
 TEST_DATA = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data")
+
+
+def bandit(n: int, seed: int) -> dict[str, np.ndarray]:
+    """One-step problem: actions are +-0.5 at random; +0.5 pays 1 when s0 > 0, -0.5 pays 1 when s0 < 0."""
+    rng = np.random.default_rng(seed)
+    obs = rng.normal(size=(n, 3)).astype(np.float32) * np.array([1.0, 5.0, 0.1], np.float32) + 2.0
+    obs[:, 0] -= 2.0
+    act = rng.choice([-0.5, 0.5], size=(n, 1)).astype(np.float32)
+    rew = (np.sign(act[:, 0]) == np.sign(obs[:, 0])).astype(np.float32)
+    return {
+        "observations": obs,
+        "actions": act,
+        "rewards": rew,
+        "next_observations": rng.normal(size=(n, 3)).astype(np.float32) * 3 + 5,
+        "terminals": np.ones(n, bool),
+        "timeouts": np.zeros(n, bool),
+    }

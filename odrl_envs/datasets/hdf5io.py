@@ -34,6 +34,7 @@ import datetime as _dt
 import hashlib
 import json
 import os
+import stat
 from collections.abc import Iterator, Mapping
 from functools import cache
 from typing import Any
@@ -270,6 +271,143 @@ def read_attrs(attrs) -> dict[str, Any]:
 
 
 # --------------------------------------------------------------------------------------------
+# checked reading: only regular files, only data stored in the file itself, only what fits
+
+
+def check_regular_file(path: str) -> None:
+    """Refuse a missing path, or one that is not a regular file, before anything opens it: opening
+    a FIFO waits for a writer for ever, and a device or directory is no dataset."""
+    try:
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        raise FileNotFoundError(f"no dataset file at {path}") from None
+    except OSError as exc:
+        raise DatasetError(f"{path}: cannot be read ({exc.strerror or exc}); pass a readable hdf5 file") from None
+    if not stat.S_ISREG(mode):
+        what = ("a FIFO (named pipe)" if stat.S_ISFIFO(mode) else "a directory" if stat.S_ISDIR(mode)
+                else "a device or socket")
+        raise DatasetError(f"{path}: {what}, not a regular file; pass the path of an hdf5 dataset file itself")
+
+
+def available_memory() -> int | None:
+    """Bytes this process can still allocate: the system's available memory, or what is left under
+    its cgroup's limit where that is less; None where neither can be read."""
+    avail = None
+    try:
+        import psutil  # optional: most exact where it is installed
+
+        avail = int(psutil.virtual_memory().available)
+    except ImportError:
+        try:
+            with open("/proc/meminfo", encoding="ascii") as f:
+                for line in f:
+                    if line.startswith("MemAvailable:"):
+                        avail = int(line.split()[1]) * 1024
+                        break
+        except (OSError, ValueError):
+            pass
+    if avail is None:
+        try:
+            avail = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+        except (ValueError, OSError, AttributeError):
+            pass
+    for limit_file, usage_file in (("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current"),
+                                   ("/sys/fs/cgroup/memory/memory.limit_in_bytes",
+                                    "/sys/fs/cgroup/memory/memory.usage_in_bytes")):
+        try:
+            with open(limit_file, encoding="ascii") as f:
+                limit = f.read().strip()
+            with open(usage_file, encoding="ascii") as f:
+                usage = int(f.read().strip())
+        except (OSError, ValueError):
+            continue
+        if limit.isdigit() and int(limit) < 2**60:  # "max" or a huge number: no limit
+            usage -= _cgroup_reclaimable(os.path.dirname(limit_file))  # page cache the kernel gives back
+            left = max(0, int(limit) - usage)
+            avail = left if avail is None else min(avail, left)
+        break
+    return avail
+
+
+def _cgroup_reclaimable(cgroup_dir: str) -> int:
+    """Bytes of a cgroup's usage that are inactive page cache (``inactive_file``), 0 where unreadable."""
+    try:
+        with open(os.path.join(cgroup_dir, "memory.stat"), encoding="ascii") as f:
+            for line in f:
+                key, _, value = line.partition(" ")
+                if key in ("inactive_file", "total_inactive_file"):
+                    return int(value)
+    except (OSError, ValueError):
+        pass
+    return 0
+
+
+def _gib(n: float) -> str:
+    return f"{n / 2**30:.1f} GiB" if n >= 2**30 else f"{n / 2**20:.1f} MiB"
+
+
+def _link_type(group: h5py.Group, name: str):
+    """The kind of link ``name`` is in ``group`` (hard, soft, external), found without following it;
+    None when there is none (``name in group`` would follow an external link into its file)."""
+    try:
+        return group.id.links.get_info(name.encode()).type
+    except (KeyError, RuntimeError):
+        return None
+
+
+def read_members(f: h5py.File, path: str, keys) -> dict[str, np.ndarray]:
+    """The datasets named ``keys`` at the root of the open file ``f`` (those present; groups are
+    left out), each checked before anything is read: stored in this file itself (no soft or external
+    link, no external raw storage, no virtual dataset, any of which reads other files), and all of
+    them together small enough for the memory available. Refusals are DatasetError naming the member."""
+    datasets: dict[str, h5py.Dataset] = {}
+    for key in keys:
+        kind = _link_type(f, key)
+        if kind is None:
+            continue
+        if kind == h5py.h5l.TYPE_SOFT:
+            target = f.get(key, getlink=True).path
+            raise DatasetError(f"{path}: member {key!r} is a soft link (to {target}), refused: a dataset file holds its "
+                               "arrays itself; re-save the file with the array copied in")
+        if kind == h5py.h5l.TYPE_EXTERNAL:
+            link = f.get(key, getlink=True)
+            raise DatasetError(f"{path}: member {key!r} is an external link (to {link.path} in {link.filename}), "
+                               "refused: it would read another file; re-save the file with the array copied in")
+        if kind != h5py.h5l.TYPE_HARD:
+            raise DatasetError(f"{path}: member {key!r} is a user-defined link, refused; re-save the file with the "
+                               "array copied in")
+        obj = f[key]
+        if not isinstance(obj, h5py.Dataset):
+            continue
+        if obj.is_virtual:
+            sources = sorted({vs.file_name for vs in obj.virtual_sources()})
+            raise DatasetError(f"{path}: member {key!r} is a virtual dataset (its data live in {', '.join(sources)}), "
+                               "refused: it would read other files; re-save the file with the array copied in")
+        plist = obj.id.get_create_plist()
+        if plist.get_external_count() > 0:
+            name = plist.get_external(0)[0]
+            name = name.decode("utf-8", "replace") if isinstance(name, bytes) else name
+            raise DatasetError(f"{path}: member {key!r} keeps its data in external raw storage ({name}), refused: it "
+                               "would read another file; re-save the file with the array stored in it")
+        datasets[key] = obj
+    sizes = {k: int(np.prod(d.shape, dtype=np.float64) * d.dtype.itemsize) if d.shape else d.dtype.itemsize
+             for k, d in datasets.items()}
+    total = sum(sizes.values())
+    avail = available_memory()
+    if avail is not None and total > avail:
+        big = max(sizes, key=sizes.get)
+        d = datasets[big]
+        raise DatasetError(f"{path}: member {big!r} declares shape {d.shape} of {d.dtype} ({_gib(sizes[big])}); the "
+                           f"arrays to read need {_gib(total)}, more than the {_gib(avail)} of memory available. The "
+                           "file is damaged, or too large for this machine: use a smaller file or more memory")
+    try:
+        return {k: d[()] for k, d in datasets.items()}
+    except MemoryError:
+        raise DatasetError(f"{path}: its arrays ({_gib(total)}) do not fit in the memory available; use a smaller "
+                           "file or more memory") from None
+
+
+# --------------------------------------------------------------------------------------------
 # write / read
 
 
@@ -301,12 +439,13 @@ def read_dataset(path: str, task: str | None = None, verify: bool = True) -> Dat
     action widths. ``verify`` recomputes ``content_sha256``. Raises ``FileNotFoundError`` for a
     missing file and :class:`DatasetError` for an unreadable, truncated, corrupt or invalid one.
     """
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"no dataset file at {path}")
+    check_regular_file(path)
     try:
         with h5py.File(path, "r") as f:
             meta = read_attrs(f.attrs)
-            raw = {k: f[k][()] for k in ARRAY_KEYS if k in f}
+            raw = read_members(f, path, ARRAY_KEYS)
+    except DatasetError:
+        raise
     except (OSError, KeyError, ValueError, json.JSONDecodeError) as exc:
         raise DatasetError(
             f"{path}: cannot be read as hdf5 ({exc}); the file is truncated or corrupt. Delete it "

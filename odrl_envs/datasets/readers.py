@@ -26,7 +26,16 @@ from typing import Any
 import h5py
 import numpy as np
 
-from odrl_envs.datasets.hdf5io import ARRAY_KEYS, Dataset, DatasetError, read_attrs, read_dataset, validate_arrays
+from odrl_envs.datasets.hdf5io import (
+    ARRAY_KEYS,
+    Dataset,
+    DatasetError,
+    check_regular_file,
+    read_attrs,
+    read_dataset,
+    read_members,
+    validate_arrays,
+)
 from odrl_envs.datasets.shipped import file_sha256
 from odrl_envs.envs import MAX_EPISODE_STEPS, ROBOTS
 from odrl_envs.tasks import resolve_task_id, robot_of
@@ -151,12 +160,13 @@ def read_d4rl_layout(path: str, task: str | None = None, kind: str = "source", o
     whose metadata records ``origin``, the source file and what was inferred.
     """
 
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"no dataset file at {path}")
+    check_regular_file(path)
     try:
         with h5py.File(path, "r") as f:
-            raw = {k: f[k][()] for k in ARRAY_KEYS if k in f and isinstance(f[k], h5py.Dataset)}
+            raw = read_members(f, path, ARRAY_KEYS)  # only data stored in this file, and only what fits
             file_attrs = read_attrs(f.attrs)
+    except DatasetError:
+        raise
     except (OSError, KeyError, ValueError) as exc:
         raise DatasetError(f"{path}: cannot be read as hdf5 ({exc}); the file is truncated or corrupt") from None
     for key in ("observations", "actions", "rewards", "terminals"):
@@ -281,8 +291,7 @@ def read_odrl(path: str, task: str | None = None) -> Dataset:
 
 def read_any(path: str, task: str | None = None) -> Dataset:
     """A file of this package, D4RL or ODRL, recognised by its attributes and name."""
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"no dataset file at {path}")
+    check_regular_file(path)  # before h5py opens it: a FIFO would block the open for ever
     try:
         with h5py.File(path, "r") as f:
             ours = "format_version" in f.attrs and "kind" in f.attrs

@@ -27,7 +27,7 @@ import os
 import sys
 from typing import Any
 
-from odrl_envs.atomic import check_writable_dir
+from odrl_envs.atomic import check_writable_dir, open_lock_file
 from odrl_envs.datasets.collection import (
     DEFAULT_SOURCE_ENVS,
     TARGET_QUALITIES,
@@ -203,7 +203,8 @@ def load(
     import fcntl
 
     # two processes that need the same missing dataset build it once: the second waits, then reads it
-    with open(f"{file}.lock", "a") as lock:
+    lock = open_lock_file(f"{file}.lock")  # never through a symlink, never a FIFO
+    try:
         fcntl.flock(lock, fcntl.LOCK_EX)
         try:
             if os.path.exists(file):
@@ -212,6 +213,8 @@ def load(
             return _build(name, kind, n, seed, ft, file, policy_dir, progress, quality)
         finally:
             fcntl.flock(lock, fcntl.LOCK_UN)
+    finally:
+        os.close(lock)
 
 
 def _check_behaviour_policy(ds: Dataset, file: str, task: str, policy_dir: str | None) -> None:

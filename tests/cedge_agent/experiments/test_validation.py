@@ -245,8 +245,8 @@ def test_training_scalars_are_mirrored_to_tensorboard(tmp_path):
     import shutil
 
     import numpy as np
+    from helpers import bandit
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-    from test_iql import bandit
 
     from cedge_agent.learners.iql import IQLConfig, train_iql
 

@@ -9,8 +9,7 @@ import sys
 import numpy as np
 import pytest
 import torch
-from helpers import REPO, rollout_dataset
-from test_iql import bandit
+from helpers import REPO, bandit, rollout_dataset
 
 from cedge_agent.learners.dara import DARAConfig, augment_rewards, dynamics_log_ratio, train_classifiers
 from cedge_agent.learners.offline_rl import MixedSampler

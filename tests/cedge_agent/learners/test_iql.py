@@ -9,6 +9,7 @@ import shutil
 import numpy as np
 import pytest
 import torch
+from helpers import bandit
 
 from cedge_agent.learners.iql import IQL, IQLConfig, train_iql
 from cedge_agent.learners.offline_rl import MixedSampler, fit_normalizer, validate_dataset
@@ -17,23 +18,6 @@ pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 SMALL = IQLConfig(hidden_dim=64, max_steps=1500, eval_every=0, log_every=500, checkpoint_every=500, batch_size=128)
-
-
-def bandit(n: int, seed: int) -> dict[str, np.ndarray]:
-    """One-step problem: actions are +-0.5 at random; +0.5 pays 1 when s0 > 0, -0.5 pays 1 when s0 < 0."""
-    rng = np.random.default_rng(seed)
-    obs = rng.normal(size=(n, 3)).astype(np.float32) * np.array([1.0, 5.0, 0.1], np.float32) + 2.0
-    obs[:, 0] -= 2.0
-    act = rng.choice([-0.5, 0.5], size=(n, 1)).astype(np.float32)
-    rew = (np.sign(act[:, 0]) == np.sign(obs[:, 0])).astype(np.float32)
-    return {
-        "observations": obs,
-        "actions": act,
-        "rewards": rew,
-        "next_observations": rng.normal(size=(n, 3)).astype(np.float32) * 3 + 5,
-        "terminals": np.ones(n, bool),
-        "timeouts": np.zeros(n, bool),
-    }
 
 
 @pytest.fixture(scope="module", params=["float32", "bfloat16"])
