@@ -21,9 +21,10 @@ from cedge_agent.experiments.configs import DATA_CHOICES, GUIDANCE_CHOICES, METH
 from cedge_agent.experiments.grid import DIE_WITH_PARENT, GridRun, expand_tasks, run_grid
 from cedge_agent.experiments.pipeline import UNTIL_CHOICES, Pipeline, check_device
 from cedge_agent.experiments.presets import PRESETS, RunSpec, resolve_config, run_label
+from cedge_agent.experiments.records import has_record, make_record, write_record
 from cedge_agent.experiments.runs import absolute_outputs, read_record
 from cedge_agent.runtime.memory import keep_freed_memory
-from cedge_agent.validation import cli_int
+from cedge_agent.validation import cli_error_line, cli_int
 from odrl_envs.datasets.collection import die_with_parent
 from odrl_envs.tasks import resolve_task_id
 
@@ -64,6 +65,12 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--methods", nargs="+", default=None, choices=METHODS, metavar="METHOD")
     g.add_argument("--seeds", nargs="+", default=None, type=cli_int(0, 2**31 - 1), metavar="SEED")
     g.add_argument("--address", default=None, help="a Ray cluster to run the grid on: auto or ray://HOST:PORT")
+    g.add_argument("--results-dir", default=None, metavar="DIR",
+                   help="write each evaluated run's compact record here (e.g. results); a grid skips every run "
+                        "whose record with the same task, label, preset, seed and config is already there")
+    g.add_argument("--gpus-per-task", type=float, default=1.0, metavar="FRACTION",
+                   help="share of a GPU each GPU stage of a grid asks Ray for with --device cuda (e.g. 0.25: four "
+                        "runs per GPU); data collection asks for none")
     g.add_argument("--max-retries", type=cli_int(0, 100), default=2,
                    help="times a failed or killed run of a grid is retried (it resumes from its checkpoints)")
     return p
@@ -92,6 +99,8 @@ def run_one(args, method: str, until: str | None = None) -> dict:
     pipeline = Pipeline(spec, config, run_dir, args.prior_cache, device=args.device)
     print(f"== {pipeline.label} on {spec.task} (preset {spec.preset}, seed {spec.seed}) -> {pipeline.run.dir}")
     record = pipeline.execute(evaluate=not args.no_eval, until=until or args.until)
+    if args.results_dir and "evaluate" in record.get("stages", {}):
+        print(f"   run record: {write_record(args.results_dir, make_record(pipeline.run.dir))}")
     return {**record, "run_dir": pipeline.run.dir}
 
 
@@ -153,6 +162,8 @@ def grid_argv(args, spec, run_dir: str) -> tuple[str, ...]:
         argv += ["--set", *(_absolute_path_override(o) for o in args.set)]
     if args.no_eval:
         argv.append("--no-eval")
+    if args.results_dir:
+        argv += ["--results-dir", os.path.abspath(args.results_dir)]
     return tuple(argv)
 
 
@@ -178,19 +189,27 @@ def run_grid_cli(args) -> int:
     if not tasks or not methods:
         print("train.py: a grid needs tasks (--tasks or --task) and methods (--methods or --method)", file=sys.stderr)
         return 2
-    runs = []
+    runs, recorded = [], []
     for task in tasks:  # every config resolved and validated before anything starts
         for method in methods:
             for seed in args.seeds or [args.seed]:
                 spec, config, run_dir = resolve_run(args, task, method, seed)
+                if args.results_dir and has_record(args.results_dir, spec, config):
+                    recorded.append(spec)
+                    continue
                 runs.append(GridRun(spec, config, os.path.abspath(run_dir), grid_argv(args, spec, run_dir)))
+    if recorded:
+        print(f"grid: {len(recorded)} runs already have a record in {args.results_dir}, skipped")
+    if not runs:
+        return 0
     if len(runs) == 1:
         args.task, args.seed = runs[0].spec.task, runs[0].spec.seed
         return None  # one run: as a plain train.py call
     print(f"grid: {len(tasks)} tasks x {len(methods)} methods x {len(args.seeds or [args.seed])} seeds = "
           f"{len(runs)} runs (preset {args.preset}) under {os.path.abspath(args.runs_root)}")
     outcome = run_grid(runs, train_script=os.path.abspath(__file__), threads=args.threads, device=args.device,
-                       until=args.until, address=args.address, max_retries=args.max_retries)
+                       until=args.until, address=args.address, max_retries=args.max_retries,
+                       gpus_per_task=args.gpus_per_task)
     print(f"grid: {len(outcome['completed'])}/{len(runs)} runs complete, {len(outcome['failed'])} failures")
     for name, reason in outcome["failed"].items():
         print(f"  FAILED {name}: {reason}")
@@ -198,6 +217,16 @@ def run_grid_cli(args) -> int:
 
 
 def main(argv=None) -> int:
+    """Exit codes: 0 done, 1 a grid run failed, 2 an error (one line), 130 interrupted (Ctrl-C)."""
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:  # every file is written atomically: what was cut off is absent, never half there
+        print("train.py: interrupted; finished stages and checkpoints are kept, rerun the same command to resume",
+              file=sys.stderr)
+        return 130
+
+
+def _main(argv=None) -> int:
     if os.environ.get(DIE_WITH_PARENT, "").isdigit():  # a task of a grid: end with the Ray worker that ran it
 
         die_with_parent(int(os.environ.pop(DIE_WITH_PARENT)))
@@ -214,8 +243,7 @@ def main(argv=None) -> int:
         try:
             code = run_grid_cli(args)
         except (ValueError, KeyError, OSError, ImportError) as exc:
-            msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
-            print(f"train.py: error: {msg}", file=sys.stderr)
+            print(f"train.py: error: {cli_error_line(exc)}", file=sys.stderr)
             return 2
         if code is not None:
             return code
@@ -238,8 +266,7 @@ def main(argv=None) -> int:
             for method in methods:
                 records.append(run_one(args, method))
     except (ValueError, KeyError, OSError, FloatingPointError) as exc:  # OSError: busy run, unwritable, disk full
-        msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
-        print(f"train.py: error: {msg}", file=sys.stderr)
+        print(f"train.py: error: {cli_error_line(exc)}", file=sys.stderr)
         return 2
     if args.print_config:
         return 0

@@ -43,10 +43,13 @@ class PriorConfig:
     n_groups: int = 8  # GroupNorm groups
     n_timesteps: int = 20  # T, discrete cosine schedule
     cosine_s: float = 0.008
-    # Fraction of each training batch trained WITHOUT first-state inpainting, so the same prior also
-    # serves unconditioned sampling (synthetic generation). The denoiser sees a known-mask channel.
-    # Not a paper value (the paper always inpaints); 0.0 reproduces it.
+    # Fraction of each training batch whose first state is noised like the rest (the paper's plain
+    # tau_0-regression, Algorithm 1, is 1.0); the others keep it clean and out of the loss, as the
+    # planner inpaints it, so one prior serves planning and unconditioned generation.
     uncond_prob: float = 0.25
+    # An extra input channel flags the inpainted first state (1) to the denoiser; the paper's
+    # denoiser sees the trajectory alone (False).
+    mask_channel: bool = True
     lr: float = 2e-4
     weight_decay: float = 1e-5
     betas: tuple[float, float] = (0.9, 0.999)
@@ -72,7 +75,7 @@ class PriorConfig:
         check_fields(self, {
             "horizon": integer(2, 1024), "dim_mults": int_tuple(1, 16, 1, 6), "base_channels": integer(1, 512),
             "time_emb_dim": integer(1, 1024), "kernel_size": integer(1, 31), "n_groups": integer(1, 256),
-            "n_timesteps": integer(1, 1000), "cosine_s": number(0, 1, lo_open=True), "uncond_prob": number(0, 1),
+            "n_timesteps": integer(1, 1000), "cosine_s": number(0, 1, lo_open=True), "uncond_prob": number(0, 1), "mask_channel": boolean,
             "lr": number(0, 1, lo_open=True), "weight_decay": number(0, 10), "betas": number_tuple(2, 0, 1, hi_open=True),
             "batch_size": integer(1, 65_536), "steps": STEPS, "ema_decay": number(0, 1),
             "grad_clip": optional(number(0, 1e6, lo_open=True)), "log_every": INTERVAL, "ckpt_every": INTERVAL,
@@ -116,6 +119,9 @@ class EnergyConfig:
     # "segment": sum_{t<H} gamma^t r_t (the spec); "rtg": discounted return-to-go from the
     # segment's first step to the end of its episode (longer-sighted, noisier target).
     return_target: Literal["segment", "rtg"] = "segment"
+    # The return energy's segments per batch: "balanced" (half source, half target) or "union"
+    # (uniform over D_src u D_trg, the paper's Algorithm 2)
+    return_batches: Literal["balanced", "union"] = "balanced"
     lr: float = 2e-4
     weight_decay: float = 1e-4
     batch_size: int = 64  # per domain for the classifiers: 64 source + 64 target
@@ -160,6 +166,7 @@ class EnergyConfig:
             "dynamics_steps": optional(STEPS), "warmup_steps": optional(integer(0, 100_000_000)), "lr_final_ratio": number(0, 1),
             "hidden": integer(1, 4096), "return_kernel_size": integer(1, 31),
             "return_base_channels": optional(integer(1, 512)), "gamma": number(0, 1), "return_target": one_of("segment", "rtg"),
+            "return_batches": one_of("balanced", "union"),
             "lr": number(0, 1, lo_open=True), "weight_decay": number(0, 10), "batch_size": integer(2, 65_536),
             "steps": STEPS, "policy_min_log_std": number(-20, 5), "policy_max_log_std": number(-20, 5),
             "log_every": INTERVAL, "ckpt_every": INTERVAL, "domain_noise": boolean,
@@ -175,15 +182,30 @@ ENERGY_LATER_DEFAULTS: dict[str, Any] = {"return_base_channels": None, "domain_n
                                          "dynamics_hidden": 512, "dynamics_batch_size": 256,
                                          "dynamics_target_batch_size": None, "dynamics_standardize": False,
                                          "dynamics_lr": None, "dynamics_dtype": "float32", "dtype": "float32",
-                                         "dynamics_steps": None, "warmup_steps": None, "lr_final_ratio": 1.0}
+                                         "dynamics_steps": None, "warmup_steps": None, "lr_final_ratio": 1.0,
+                                         "return_batches": "balanced"}
+# likewise for the prior (its cache key) and the guidance (a run's config)
+PRIOR_LATER_DEFAULTS: dict[str, Any] = {"mask_channel": True}
+GUIDANCE_LATER_DEFAULTS: dict[str, Any] = {"policy_energy": "neg_log_likelihood", "step_limit": "none"}
 
 
-def energy_dict(config: EnergyConfig) -> dict[str, Any]:
-    d = dataclasses.asdict(config)
-    for name, default in ENERGY_LATER_DEFAULTS.items():
+def _without_later_defaults(d: dict[str, Any], later: dict[str, Any]) -> dict[str, Any]:
+    for name, default in later.items():
         if d.get(name) == default and type(d.get(name)) is type(default):
             d.pop(name)
     return d
+
+
+def energy_dict(config: EnergyConfig) -> dict[str, Any]:
+    return _without_later_defaults(dataclasses.asdict(config), ENERGY_LATER_DEFAULTS)
+
+
+def prior_dict(config: PriorConfig) -> dict[str, Any]:
+    return _without_later_defaults(dataclasses.asdict(config), PRIOR_LATER_DEFAULTS)
+
+
+def guidance_dict(config: GuidanceConfig) -> dict[str, Any]:
+    return _without_later_defaults(dataclasses.asdict(config), GUIDANCE_LATER_DEFAULTS)
 
 
 @dataclass(frozen=True)
@@ -231,9 +253,15 @@ class GuidanceConfig:
     # The reverse-sampling temperature: scales the initial noise tau_T and the noise of every
     # reverse step (1 = the prior's own distribution; lower = more typical samples).
     temperature: float = 0.5
-    # E3's gradient reaches the actions only (False) or also the states (True); False by default:
+    # E3's gradient reaches the actions only (False) or the whole segment (True, the paper's):
     # through the states it drags them off the data manifold, to where the policy peaks (docs/design.md)
     policy_state_grad: bool = False
+    # E3 = +sum_t log pi(a_t|s_t) ("log_likelihood", the paper's Eq. 9: descending it moves actions
+    # away from the source policy's preferences) or -sum_t log pi ("neg_log_likelihood": toward them)
+    policy_energy: Literal["neg_log_likelihood", "log_likelihood"] = "neg_log_likelihood"
+    # "noise": each sample's guidance displacement of a reverse step is held to a per-entry RMS of
+    # that step's posterior noise std (the paper is silent on rho_k); "none": as rho_k gives it
+    step_limit: Literal["none", "noise"] = "none"
     n_candidates: int = 64
     dtype: Literal["float32", "bfloat16"] = "float32"  # autocast dtype of the networks
     # torch.compile the denoiser call and the guidance gradient (inductor fuses the elementwise work
@@ -254,6 +282,7 @@ class GuidanceConfig:
             "guidance_clip": optional(number(0, 1e6, lo_open=True)), "form": one_of("score", "mean", "x0"),
             "normalize_terms": boolean, "stop_grad_steps": integer(0, 1000), "skip_noisiest": integer(0, 1000),
             "temperature": number(0, 10), "policy_state_grad": boolean,
+            "policy_energy": one_of("neg_log_likelihood", "log_likelihood"), "step_limit": one_of("none", "noise"),
             "n_candidates": integer(1, 4096), "dtype": DTYPE, "compile": boolean, "dynamics_pull": number(0, 1),
             "dynamics_rollout": number(0, 1),
         })
@@ -279,6 +308,8 @@ class CEDGEConfig:
         # fields added later are left out at their "as before" default, so the JSON (and the
         # training-resume identity built from it) of an existing config does not change
         d["energy"] = energy_dict(self.energy)
+        d["prior"] = prior_dict(self.prior)
+        d["guidance"] = guidance_dict(self.guidance)
         return d
 
     def to_json(self) -> str:

@@ -239,13 +239,23 @@ def init_ray(address: str | None, n_cpus: int | None = None):
     return ray
 
 
+def cpu_argv(argv: Sequence[str]) -> list[str]:
+    """A task's train.py arguments with ``--device cpu`` (a task Ray gives no GPU sees none)."""
+    out = list(argv)
+    if "--device" in out:
+        out[out.index("--device") + 1] = "cpu"
+    return out
+
+
 def run_grid(runs: Sequence[GridRun], *, train_script: str, threads: int = 1, device: str = "cpu",
              until: str | None = None, address: str | None = None, max_retries: int = 2,
-             progress: bool = True, n_cpus: int | None = None) -> dict:
+             progress: bool = True, n_cpus: int | None = None, gpus_per_task: float = 1.0) -> dict:
     """Run every phase of the grid on Ray; returns {"completed": [names], "failed": {name: reason}}.
     Runs whose record shows them complete are skipped (Ray is not even started when all are).
 
-    Each task asks Ray for ``threads`` CPUs (and one GPU when ``device`` is cuda); a failed or
+    Each task asks Ray for ``threads`` CPUs, and when ``device`` is cuda ``gpus_per_task`` of a GPU
+    (a fraction packs several tasks on one GPU) for every phase but data collection, which runs on
+    the CPU; a failed or
     killed task is retried ``max_retries`` times. A failure is reported with its log and the grid
     goes on; a run whose shared work failed retries that work itself in the last phase."""
     from tqdm.auto import tqdm
@@ -258,13 +268,14 @@ def run_grid(runs: Sequence[GridRun], *, train_script: str, threads: int = 1, de
         return {"completed": [r.name for r in done_before], "failed": {}}
     ray = init_ray(address, n_cpus)
     have = ray.cluster_resources()
-    gpus = 1 if device.startswith("cuda") else 0
+    gpus = gpus_per_task if device.startswith("cuda") else 0
+    if device.startswith("cuda") and not (gpus_per_task > 0 and (gpus_per_task <= 1 or float(gpus_per_task).is_integer())):
+        raise ValueError(f"--gpus-per-task {gpus_per_task:g}: Ray takes a fraction in (0, 1] or a whole number of GPUs")
     if have.get("CPU", 0) < threads or have.get("GPU", 0) < gpus:  # Ray would leave such tasks pending forever
         raise ValueError(f"each run asks for --threads {threads} CPUs{' and a GPU' if gpus else ''}; the Ray cluster "
                          f"has {have.get('CPU', 0):g} CPUs and {have.get('GPU', 0):g} GPUs: lower --threads "
                          f"{'or use --device cpu ' if gpus else ''}or add nodes")
-    remote = ray.remote(num_cpus=threads, num_gpus=gpus,
-                        max_retries=max_retries, retry_exceptions=True)(run_task)
+    remote = ray.remote(num_cpus=threads, max_retries=max_retries, retry_exceptions=True)(run_task)
     plan = plan_phases(runs, until)
     total = sum(len(r) for _, _, r in plan)
     failed: dict[str, str] = {}
@@ -274,9 +285,11 @@ def run_grid(runs: Sequence[GridRun], *, train_script: str, threads: int = 1, de
     for phase, stage, members in plan:
         bar.set_description(f"grid: {phase}")
         pending = {}
+        on_gpu = gpus > 0 and stage != "data"  # collection steps MuJoCo on the CPU
         for run in members:
-            argv = [*run.argv, *(["--until", stage] if stage else [])]
-            pending[remote.remote(train_script, argv, os.path.join(run.run_dir, "grid.log"), threads)] = run
+            argv = [*(run.argv if on_gpu else cpu_argv(run.argv)), *(["--until", stage] if stage else [])]
+            task = remote.options(num_gpus=gpus if on_gpu else 0)
+            pending[task.remote(train_script, argv, os.path.join(run.run_dir, "grid.log"), threads)] = run
         while pending:
             ready, _ = ray.wait(list(pending), num_returns=1)
             run = pending.pop(ready[0])

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from cedge_agent.checkpoints import load_training_state
-from cedge_agent.config import ENERGY_LATER_DEFAULTS, GuidanceConfig
+from cedge_agent.config import ENERGY_LATER_DEFAULTS, GuidanceConfig, prior_dict
 from cedge_agent.experiments.configs import PipelineConfig
 from cedge_agent.experiments.presets import RunSpec, check_task_config, prior_trains_on_target, run_label
 from cedge_agent.experiments.runs import Run, exclusive_run, sha256_json
@@ -43,27 +43,32 @@ from cedge_agent.learners.td3bc import train_td3bc
 from cedge_agent.models.diffusion import TrajectoryPrior
 from cedge_agent.models.energies import ENERGY_JSON, EnergySet, train_energies
 from cedge_agent.models.rewards import RewardModel, train_reward_model
+from cedge_agent.runtime.devices import canonical_device
 from cedge_agent.sampling.planner import PLANNER_JSON, CEDGEPlanner
 from cedge_agent.sampling.synthetic import generate_synthetic, sampler_fns
 from cedge_agent.training.prior import train_prior
 from odrl_envs import datasets, make
-from odrl_envs.atomic import check_writable_dir
+from odrl_envs.atomic import check_writable_dir, open_lock_file
 from odrl_envs.datasets.hdf5io import content_sha256
 from odrl_envs.evaluation import check_replaces_only_a_rerun, evaluate, evaluation_identity
 from odrl_envs.tasks import resolve_task_id, robot_of
 
 
 def check_device(device: str) -> str:
-    """`cpu`, `cuda` or `cuda:N`, checked against what this machine has."""
+    """`cpu`, `cuda` or `cuda:N`, checked against what this machine has; returned canonical
+    (`cuda` -> `cuda:0`), the one form every later device comparison sees."""
     if device == "cpu":
         return device
     if device.startswith("cuda"):
         if not torch.cuda.is_available():
             raise ValueError(f"--device {device}: CUDA is not available on this machine (torch {torch.__version__}); use --device cpu")
-        idx = int(device.split(":")[1]) if ":" in device else 0
-        if idx >= torch.cuda.device_count():
+        try:
+            dev = canonical_device(device)
+        except RuntimeError:
+            raise ValueError(f"--device {device!r} is not a device name; use cuda or cuda:N") from None
+        if dev.index >= torch.cuda.device_count():
             raise ValueError(f"--device {device}: only {torch.cuda.device_count()} CUDA device(s) here")
-        return device
+        return str(dev)
     raise ValueError(f"--device {device!r} unknown; use cpu or cuda[:N]")
 
 
@@ -94,7 +99,7 @@ def _merge(a, b) -> dict[str, np.ndarray]:
 def prior_key(config: PipelineConfig, robot: str, data_hashes: list[str]) -> str:
     """What a prior is a function of: its config, the robot, the content of its training data, the seed."""
     return sha256_json(
-        {"prior": dataclasses.asdict(config.cedge.prior), "robot": robot, "data": data_hashes, "seed": config.cedge.seed}
+        {"prior": prior_dict(config.cedge.prior), "robot": robot, "data": data_hashes, "seed": config.cedge.seed}
     )[:16]
 
 
@@ -143,7 +148,13 @@ class Pipeline:
         outputs = self.run.outputs(stage)
         moved = os.path.join(self.prior_cache, outputs["cache_path"]) if outputs.get("cache_path") else None
         done_file = "prior.json" if stage == "prior" else ENERGY_JSON  # written last: the artifact is complete
-        return moved if moved and os.path.isfile(os.path.join(moved, done_file)) else outputs["dir"]
+        found = moved if moved and os.path.isfile(os.path.join(moved, done_file)) else outputs["dir"]
+        cache = os.path.realpath(self.prior_cache)
+        if os.path.commonpath([os.path.realpath(found), cache]) != cache and \
+                os.path.commonpath([os.path.realpath(found), os.path.realpath(self.run.dir)]) != os.path.realpath(self.run.dir):
+            raise ValueError(f"{self.run.path}: the {stage} stage names {found}, outside the prior cache {self.prior_cache} "
+                             "and the run; the record is damaged or crafted: train the run again into a fresh --run-dir")
+        return found
 
     def energies(self):
         if self._energies is None:
@@ -451,12 +462,15 @@ def _exclusive(lock_path: str):
     """An exclusive advisory lock: a second run of the same prior waits, then reuses it."""
     import fcntl
 
-    with open(lock_path, "a") as f:
-        fcntl.flock(f, fcntl.LOCK_EX)
+    fd = open_lock_file(lock_path)  # never through a symlink, never a FIFO
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
         try:
             yield
         finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
+            fcntl.flock(fd, fcntl.LOCK_UN)
+    finally:
+        os.close(fd)
 
 
 def agent_stage_of(method: str) -> str:
@@ -499,9 +513,15 @@ def load_agent(path: str, device: str = "cpu", processes: int = 1):
     if os.path.isdir(path):
         if not os.path.exists(os.path.join(path, PLANNER_JSON)):
             raise ValueError(f"{path} is a directory but not a CEDGE planner (no {PLANNER_JSON}); pass a planner or a model zip")
-        return CEDGEPlanner.load(path, device=device, processes=processes)
-    if not os.path.isfile(path):
+        try:
+            return CEDGEPlanner.load(path, device=device, processes=processes)
+        except (TypeError, AttributeError, IndexError) as exc:  # a planner file whose values have the wrong JSON types
+            raise ValueError(f"{path}: its files do not have the shapes a CEDGE planner writes ({exc}); the planner "
+                             "is damaged, train it again") from None
+    if not os.path.exists(path):
         raise FileNotFoundError(f"no model at {path}; pass a CEDGE planner directory or an SB3 model zip")
+    if not os.path.isfile(path):  # a FIFO or device: reading it could block forever
+        raise ValueError(f"{path} is not a regular file; pass a CEDGE planner directory or an SB3 model zip")
     if processes != 1:
         raise ValueError(f"--processes {processes} splits a CEDGE planner's decisions; {path} is a model zip "
                          "(its policy acts in one process): leave --processes at 1")

@@ -19,6 +19,7 @@ import sys
 import torch
 
 from cedge_agent.checkpoints import load_json
+from cedge_agent.experiments.presets import run_label
 from cedge_agent.experiments.runs import read_record, sha256_json
 from cedge_agent.runtime.precision import native_bfloat16
 from odrl_envs import __version__
@@ -110,6 +111,20 @@ def make_record(run_dir: str, machine: str | None = None, version: str | None = 
 def record_path(root: str, record: dict) -> str:
     name = record["label"].replace("[", "-").replace("]", "").replace("+", "_")
     return os.path.join(root, record["task"], f"{name}-{record['preset']}-seed{record['seed']}.json")
+
+
+def has_record(root: str, spec, config) -> bool:
+    """Whether ``root`` holds the record of this run: the same task, label, preset and seed, and a
+    resolved config of the same hash."""
+    label = run_label(spec, config)
+    path = record_path(root, {"task": spec.task, "label": label, "preset": spec.preset, "seed": spec.seed})
+    if not os.path.isfile(path):
+        return False
+    try:
+        data = load_json(path)
+    except (OSError, ValueError):
+        return False
+    return is_record(data) and data.get("config_sha256") == sha256_json(config.to_dict())
 
 
 def write_record(root: str, record: dict) -> str:

@@ -374,6 +374,21 @@ def plot_aggregates(aggregates: dict[str, dict], path: str) -> str:
     return path
 
 
+PAPER_TABLE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "paper_table1.json")
+
+
+def paper_reference_table() -> str:
+    """The paper's own Table 1 (gravity and friction shifts, medium target data, mean ± std over 3
+    seeds), as markdown: the numbers these runs are compared with."""
+    with open(PAPER_TABLE, encoding="utf-8") as f:
+        table = json.load(f)
+    methods = table["columns"]
+    lines = [f"From {table['source']}.", "", "| task | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
+    for row in table["rows"]:
+        lines.append(f"| {row['task']} | " + " | ".join(f"{row[m][0]:.1f} ± {row[m][1]:.1f}" for m in methods) + " |")
+    return "\n".join(lines)
+
+
 README_START, README_END = "<!-- results:start -->", "<!-- results:end -->"
 
 
@@ -417,6 +432,7 @@ def build_report(runs_dir: str, out_dir: str | None = None, name: str = "report.
         if aggregates:
             agg_png = plot_aggregates(aggregates, os.path.join(out_dir, "aggregates.png"))
             parts += ["", f"![aggregates]({os.path.basename(agg_png)})"]
+    parts += ["", "## The paper's Table 1, for reference", "", paper_reference_table()]
     stage_table = _stage_table(results)
     if stage_table:
         parts += ["", "## Wall time of each stage", "", stage_table]

@@ -41,6 +41,7 @@ from cedge_agent.checkpoints import (
     save_training_state,
 )
 from cedge_agent.models.energies import DomainEnergy
+from cedge_agent.runtime.devices import canonical_device, restore_generator
 from cedge_agent.validation import INTERVAL, SEED, STEPS, check_fields, integer, number
 
 CLASSIFIER_JSON, CLASSIFIER_TENSORS = "classifiers.json", "classifiers.safetensors"
@@ -80,7 +81,7 @@ def train_classifiers(source: Mapping[str, np.ndarray], target: Mapping[str, np.
     inputs); resumable from ``run_dir/classifiers_ckpt.pt``; the result goes to ``run_dir``."""
     from tqdm.auto import tqdm
 
-    device = torch.device(device)
+    device = canonical_device(device)
     src, trg = _transitions(source, device), _transitions(target, device)
     obs_dim, act_dim = src[0].shape[1], src[1].shape[1]
     if (trg[0].shape[1], trg[1].shape[1]) != (obs_dim, act_dim):
@@ -102,7 +103,7 @@ def train_classifiers(source: Mapping[str, np.ndarray], target: Mapping[str, np.
             raise ValueError(f"{ckpt}: a checkpoint of other DARA settings or data; delete it to start over")
         clf.load_state_dict(st["model"])
         opt.load_state_dict(st["opt"])
-        gen.set_state(st["gen"].cpu())
+        restore_generator(gen, st["gen"], config.seed + int(st["step"]), ckpt)
         start = int(st["step"])
     log = CsvLog(os.path.join(run_dir, "classifiers_train.csv"), ["step", "loss"], resume_step=start,
                  tag="dara_classifiers")

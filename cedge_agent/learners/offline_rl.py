@@ -31,6 +31,7 @@ import torch
 from torch import nn
 
 from cedge_agent.checkpoints import CsvLog
+from cedge_agent.runtime.devices import canonical_device, restore_generator
 from cedge_agent.runtime.precision import warn_if_emulated
 from cedge_agent.validation import check_fields
 from odrl_envs.atomic import atomic_write, atomic_write_bytes, atomic_write_json
@@ -144,16 +145,16 @@ class MixedSampler:
         self.sizes = [int(p.shape[0]) for p in packed]
         self.offsets = np.cumsum([0] + self.sizes[:-1]).tolist()
         self.batch_sizes = [int(b) for b in batch_sizes]
-        self.generator = torch.Generator(device="cpu").manual_seed(seed)
+        self.generator = torch.Generator(device=self.data.device).manual_seed(seed)  # indices drawn where the data are
 
     def sample(self) -> torch.Tensor:
         idx = torch.cat(
             [
-                torch.randint(n, (b,), generator=self.generator) + off
+                torch.randint(n, (b,), generator=self.generator, device=self.data.device) + off
                 for n, b, off in zip(self.sizes, self.batch_sizes, self.offsets)
             ]
         )
-        return self.data.index_select(0, idx.to(self.data.device))
+        return self.data.index_select(0, idx)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -226,7 +227,7 @@ class OfflineLearner:
                  action_high: np.ndarray | float = 1.0, device: str | torch.device = "cpu") -> None:
         self.obs_dim, self.act_dim = int(obs_dim), int(act_dim)
         self.config = config if config is not None else self.CONFIG()  # the algorithm's defaults
-        self.device = torch.device(device)
+        self.device = canonical_device(device)
         warn_if_emulated(getattr(self.config, "matmul_dtype", "float32"), self.device, self.NAME)
         self.obs_mean = np.zeros(obs_dim, np.float32) if obs_mean is None else np.asarray(obs_mean, np.float32)
         self.obs_std = np.ones(obs_dim, np.float32) if obs_std is None else np.asarray(obs_std, np.float32)
@@ -559,7 +560,7 @@ def train_offline(
 
     sampler = MixedSampler([learner.pack_transitions(d) for d in datasets], batch_sizes, config.seed)
     if sampler_state is not None:
-        sampler.generator.set_state(sampler_state)
+        restore_generator(sampler.generator, sampler_state, config.seed + learner.step, str(ckpt_path))
 
     def checkpoint() -> None:
         learner.save(ckpt_path, extra={"data_sha256": fingerprint, "batch_sizes": batch_sizes,

@@ -39,6 +39,7 @@ from cedge_agent.learners.offline_rl import (
     spaces_only_env,
     train_offline,
 )
+from cedge_agent.runtime.devices import restore_generator
 
 LOSS_NAMES = ("critic_loss", "actor_loss", "bc_loss", "q_mean")
 
@@ -154,7 +155,8 @@ class TD3Family(OfflineLearner):
     def load_network_state(self, state: Mapping[str, Any]) -> None:
         for name in (*self.NETWORKS, *self.OPTIMIZERS):
             getattr(self, name).load_state_dict(state[name])
-        self.rng.set_state(state["rng"].cpu())
+        restore_generator(self.rng, state["rng"], self.config.seed + self.RNG_OFFSET + int(state.get("step", 0)),
+                          "TD3-BC checkpoint")
         self._last = state["last_losses"].to(self.device).clone()
 
 

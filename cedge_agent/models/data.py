@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from cedge_agent.checkpoints import hash_arrays
+from cedge_agent.runtime.devices import canonical_device
 from odrl_envs.datasets.episodes import episode_bounds
 
 REQUIRED_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
@@ -151,7 +152,7 @@ class SegmentDataset:
         for t in range(horizon):
             seg_ret += self.gamma**t * rew[starts_np + t]
         self.n_episodes = len(bounds)
-        dev = torch.device(device)
+        dev = canonical_device(device)
         self.obs = self.normalizer.normalize(torch.as_tensor(obs)).to(dev)
         self.next_obs = self.normalizer.normalize(torch.as_tensor(np.asarray(data["next_observations"], np.float32))).to(dev)
         self.act = torch.as_tensor(np.asarray(data["actions"], np.float32)).to(dev)

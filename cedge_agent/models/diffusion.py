@@ -9,7 +9,6 @@ serves both planning (inpainted s_0) and unconditioned synthetic generation.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import os
@@ -29,7 +28,7 @@ from cedge_agent.checkpoints import (
     save_json,
     save_tensors,
 )
-from cedge_agent.config import PriorConfig, prior_config_from_dict
+from cedge_agent.config import PriorConfig, prior_config_from_dict, prior_dict
 from cedge_agent.models.data import GaussianNormalizer
 from cedge_agent.models.nets import TemporalUnet
 
@@ -104,7 +103,8 @@ class TrajectoryPrior(nn.Module):
         self.config, self.obs_dim, self.act_dim = config, int(obs_dim), int(act_dim)
         self.data_hash, self.steps_trained = data_hash, int(steps_trained)
         self.model = TemporalUnet(config.horizon, obs_dim + act_dim, config.channels(), config.time_emb_dim,
-                                  config.kernel_size, config.n_groups, config.n_timesteps)
+                                  config.kernel_size, config.n_groups, config.n_timesteps,
+                                  cond_channel=config.mask_channel)
         self.register_buffer("norm_mean", normalizer.mean.clone())
         self.register_buffer("norm_std", normalizer.std.clone())
 
@@ -131,7 +131,7 @@ class TrajectoryPrior(nn.Module):
         return self.model(x, k, known)
 
     def metadata(self) -> dict:
-        return {"kind": "cedge-prior", "config": dataclasses.asdict(self.config), "obs_dim": self.obs_dim,
+        return {"kind": "cedge-prior", "config": prior_dict(self.config), "obs_dim": self.obs_dim,
                 "act_dim": self.act_dim, "data_hash": self.data_hash, "steps_trained": self.steps_trained}
 
     def tensors(self) -> dict[str, torch.Tensor]:
@@ -218,12 +218,13 @@ def _schedule_cache(prior: TrajectoryPrior) -> CosineSchedule:
 
 
 def ema_update(ema: nn.Module, model: nn.Module, decay: float, n: int) -> None:
+    """ema <- lerp(ema, model, 1 - d), d = min(decay, (1 + n) / (10 + n)); one fused call per tensor list."""
     d = min(decay, (1 + n) / (10 + n))
     with torch.no_grad():
-        for pe, pm in zip(ema.parameters(), model.parameters()):
-            pe.lerp_(pm, 1 - d)
-        for be, bm in zip(ema.buffers(), model.buffers()):
-            be.copy_(bm)
+        torch._foreach_lerp_(list(ema.parameters()), list(model.parameters()), 1 - d)
+        buffers = list(ema.buffers())
+        if buffers:
+            torch._foreach_copy_(buffers, list(model.buffers()))
 
 
 def normalize_ident(stored: Any, part: str) -> Any:

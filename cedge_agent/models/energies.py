@@ -21,9 +21,10 @@ energies (B,); lower is better. Guidance uses h = -grad_x E.
   a source model, read at "source"), sigma its per-dimension residual RMS on the rows of that head. Unlike E1 (a density ratio, blind to the prior's own physics error) it
   scores how well a segment obeys the target physics as the data show it; guidance uses it through
   GuidanceConfig.dynamics_pull.
-- Policy E3(tau) = -sum_t log pi(a_t|s_t): a Gaussian behaviour policy fitted to source (s, a) by
-  maximum likelihood. (The spec writes sum_t log pi; as an energy to be MINIMIZED the sign must be
-  negative so that guidance pulls toward behaviour-like actions, consistent with E2 = -J.)
+- Policy E3(tau) = sign * sum_t log pi(a_t|s_t): a Gaussian behaviour policy fitted to source (s, a)
+  by maximum likelihood. The paper's E3 has sign +1 (guidance compensates the source policy's
+  action preferences); -1 pulls guidance toward behaviour-like actions
+  (GuidanceConfig.policy_energy).
 """
 
 from __future__ import annotations
@@ -57,6 +58,7 @@ from cedge_agent.config import CEDGEConfig, EnergyConfig, energy_dict
 from cedge_agent.models.data import SegmentDataset
 from cedge_agent.models.diffusion import TrajectoryPrior, first_state_mask, lr_factor, normalize_ident
 from cedge_agent.models.nets import GaussianPolicy, HalfUnet, mlp
+from cedge_agent.runtime.devices import canonical_device, restore_generator
 from cedge_agent.runtime.precision import warn_if_emulated
 
 ENERGY_JSON, ENERGY_TENSORS = "energies.json", "energies.safetensors"
@@ -120,7 +122,7 @@ class ReturnEnergy(nn.Module):
 
 
 class PolicyEnergy(nn.Module):
-    """E3(x) = -sum_t log pi(a_t | s_t) with a Gaussian behaviour policy.
+    """E3(x) = sign * sum_t log pi(a_t | s_t) with a Gaussian behaviour policy.
 
     ``state_grad=False`` stops the gradient at the states, so guidance by E3 moves actions only
     (toward behaviour-like actions in the current states); see GuidanceConfig.policy_state_grad.
@@ -132,9 +134,12 @@ class PolicyEnergy(nn.Module):
         self.obs_dim = obs_dim
         self.policy = GaussianPolicy(obs_dim, act_dim, hidden, min_log_std, max_log_std)
 
-    def forward(self, x: torch.Tensor, k: torch.Tensor | None = None, state_grad: bool = True) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, k: torch.Tensor | None = None, state_grad: bool = True,
+                sign: float = -1.0) -> torch.Tensor:
+        """``sign`` * sum_t log pi(a_t | s_t): -1 (the default) pulls guidance toward the behaviour
+        policy's actions, +1 (the paper's E3) pushes it away from them."""
         s = x[..., : self.obs_dim]
-        return -self.policy.log_prob(s if state_grad else s.detach(), x[..., self.obs_dim :]).float().sum(-1)
+        return sign * self.policy.log_prob(s if state_grad else s.detach(), x[..., self.obs_dim :]).float().sum(-1)
 
 
 class TargetDynamics(nn.Module):
@@ -323,15 +328,22 @@ def energy_losses(es: EnergySet, prior: TrajectoryPrior, src: SegmentDataset, tr
                   batch: int, generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """One batch's domain, return and policy losses (fp32 scalars): ``batch`` source + ``batch``
     target transitions (or segments, with ``domain_noise``) for the classifiers, batch / 2 + batch / 2
-    segments for the return energy (target: ``key(dataset)``), ``batch`` source (s, a) for the policy."""
+    segments for the return energy (``batch`` drawn from D_src u D_trg with ``return_batches="union"``) (target: ``key(dataset)``), ``batch`` source (s, a) for the policy."""
     if es.config.domain_noise:
         l_dom = noised_domain_loss(es, prior, src.segments(src.sample_segment_idx(batch, generator)),
                                    trg.segments(trg.sample_segment_idx(batch, generator)), generator)
     else:
         l_dom = es.domain.loss(src.sample_transitions(batch, generator), trg.sample_transitions(batch, generator))
-    i_s, i_t = src.sample_segment_idx(batch // 2, generator), trg.sample_segment_idx(batch - batch // 2, generator)
-    x0 = torch.cat([src.segments(i_s), trg.segments(i_t)])
-    y = torch.cat([key(src)[i_s], key(trg)[i_t]])
+    if es.config.return_batches == "union":  # uniform over D_src u D_trg; both gathers, then a pick: no host sync
+        idx = torch.randint(len(src) + len(trg), (batch,), generator=generator, device=src.device)
+        from_src = idx < len(src)
+        i_s, i_t = idx.clamp(max=len(src) - 1), (idx - len(src)).clamp(min=0)
+        x0 = torch.where(from_src[:, None, None], src.segments(i_s), trg.segments(i_t))
+        y = torch.where(from_src, key(src)[i_s], key(trg)[i_t])
+    else:
+        i_s, i_t = src.sample_segment_idx(batch // 2, generator), trg.sample_segment_idx(batch - batch // 2, generator)
+        x0 = torch.cat([src.segments(i_s), trg.segments(i_t)])
+        y = torch.cat([key(src)[i_s], key(trg)[i_t]])
     l_ret = return_loss(es, prior, x0, y, generator)
     s, a, _ = src.sample_transitions(batch, generator)
     l_pol = -es.policy.policy.log_prob(s, a).float().mean()
@@ -386,7 +398,7 @@ def train_energies(
     """
     torch.set_flush_denormal(True)  # weight decay leaves many weights denormal; on CPU they cost ~10x per matmul
     ec = config.energy
-    device = torch.device(device)
+    device = canonical_device(device)
     if isinstance(prior, str):
         prior = TrajectoryPrior.load(prior, device)
     prior = prior.to(device).eval()
@@ -445,7 +457,7 @@ def train_energies(
                              "budget; delete the file to train these energies from the start")
         es.load_state_dict(st["model"])
         opt.load_state_dict(st["opt"])
-        gen.set_state(st["gen"].cpu())
+        restore_generator(gen, st["gen"], config.seed + int(st["step"]), ckpt_path)
         start = int(st["step"])
     fields = ["step", "domain_loss", "return_loss", "policy_nll"] + (["dynamics_mse"] if ec.dynamics else [])
     log = CsvLog(os.path.join(run_dir, "energies_train.csv"), fields, resume_step=start, tag="energies")

@@ -25,6 +25,7 @@ import torch
 from torch import nn
 
 from cedge_agent.checkpoints import CsvLog
+from cedge_agent.runtime.devices import restore_generator
 from cedge_agent.validation import check_fields
 from odrl_envs.atomic import atomic_write
 
@@ -192,7 +193,7 @@ def train_reward_model(
     model.reward_mean.fill_(float(rew[train].mean()))
     model.reward_std.fill_(float(max(rew[train].std(), 1e-6)))
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
-    generator = torch.Generator().manual_seed(config.seed)
+    generator = torch.Generator(device=device).manual_seed(config.seed)  # indices drawn on the device
 
     t = {k: torch.as_tensor(v[train], device=device) for k, v in (("o", obs), ("a", act), ("n", nxt), ("r", rew))}
     t["r"] = (t["r"] - model.reward_mean) / model.reward_std
@@ -211,7 +212,7 @@ def train_reward_model(
                 raise ValueError(f"{ckpt} was written for another config or other data; use a fresh run_dir or resume=False")
             model.load_state_dict(state["model"])
             optimizer.load_state_dict(state["optimizer"])
-            generator.set_state(state["generator"])
+            restore_generator(generator, state["generator"], config.seed + int(state["step"]), str(ckpt))
             start = int(state["step"])
         # rows after the checkpoint (a killed run's) are dropped, so the log never holds two histories
         log = CsvLog(str(run / "reward_log.csv"), ["step", "train_mse", "holdout_r2"], resume_step=start,
@@ -227,20 +228,21 @@ def train_reward_model(
 
     model.train()
     bar = tqdm(total=config.steps, initial=start, desc="reward model", disable=not progress, dynamic_ncols=True)
-    running, count = 0.0, 0
+    running, count = torch.zeros((), device=device), 0  # summed on the device: no host sync per step
     for step in range(start + 1, config.steps + 1):
-        idx = torch.randint(len(train), (config.batch_size,), generator=generator).to(device)
+        idx = torch.randint(len(train), (config.batch_size,), generator=generator, device=device)
         loss = (model.forward_standardized(t["o"][idx], t["a"][idx], t["n"][idx]) - t["r"][idx]).square().mean()
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
-        running, count = running + float(loss.detach()), count + 1
+        running, count = running + loss.detach(), count + 1
         bar.update(1)
         if run is not None and (step % config.log_every == 0 or step == config.steps):
             r2 = holdout_r2()
-            log.write(step=step, train_mse=running / count, holdout_r2=r2)
-            bar.set_postfix(mse=f"{running / count:.3g}", r2=f"{r2:.3f}")
-            running, count = 0.0, 0
+            mse = float(running) / count  # the one host sync, at logging time
+            log.write(step=step, train_mse=mse, holdout_r2=r2)
+            bar.set_postfix(mse=f"{mse:.3g}", r2=f"{r2:.3f}")
+            running, count = torch.zeros((), device=device), 0  # summed on the device: no host sync per step
         if run is not None and (step % config.checkpoint_every == 0 or step == config.steps):
             state = {"config": json.dumps(dataclasses.asdict(config)), "n": n, "data_sha256": data_sha, "step": step,
                      "model": model.state_dict(), "optimizer": optimizer.state_dict(),

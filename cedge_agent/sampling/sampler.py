@@ -34,6 +34,7 @@ import torch
 
 from cedge_agent.config import GuidanceConfig
 from cedge_agent.models.diffusion import CosineSchedule, TrajectoryPrior
+from cedge_agent.runtime.devices import canonical_device
 from cedge_agent.runtime.precision import sampling_dtype
 
 EnergyFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # (N, H, C), (1,) level -> (N,)
@@ -93,7 +94,7 @@ class GuidedSampler:
         if self.guidance.dtype not in ("float32", "bfloat16"):
             raise ValueError(f"guidance.dtype must be 'float32' or 'bfloat16', got {self.guidance.dtype!r}")
         self.horizon, self.obs_dim, self.act_dim = int(horizon), int(obs_dim), int(act_dim)
-        self.device = torch.device(device)
+        self.device = canonical_device(device)
         # a planner made where bfloat16 is native samples in float32 where it is emulated (10x slower)
         self.dtype = sampling_dtype(self.guidance.dtype, self.device)
         self.energies = dict(energies or {})
@@ -157,7 +158,8 @@ class GuidedSampler:
                 "domain": (g.lambda_domain if g.use_domain else 0.0, energies.domain),
                 "return": (g.lambda_return if g.use_return else 0.0, energies.ret),
                 "policy": (g.lambda_policy if g.use_policy else 0.0,
-                           functools.partial(energies.policy, state_grad=g.policy_state_grad)),
+                           functools.partial(energies.policy, state_grad=g.policy_state_grad,
+                                             sign=1.0 if g.policy_energy == "log_likelihood" else -1.0)),
             }
             dynamics = getattr(energies, "dynamics", None)
             if dynamics is not None:
@@ -215,7 +217,11 @@ class GuidedSampler:
             h_mean = self.guidance_grad(x, level) * free
         if guide and g.form == "x0":
             d = g.guidance_scale * self.guidance_grad(x0, self._levels[0]) * free
-            x0 = x0 + _clip_rms(d, g.guidance_clip, free)
+            d = _clip_rms(d, g.guidance_clip, free)
+            if g.step_limit == "noise":  # x0 + d moves the mean by c * d, c = beta sqrt(abar) / ((1 - abar) sqrt(alpha))
+                c = beta * sab / (one_m_ab * sqrt_a)
+                d = _clip_rms(d * c, var_g ** 0.5, free) / c
+            x0 = x0 + d
         if self.dynamics is not None:
             x_in = x0
             if first_obs is not None:  # the model steps from the known first state, not the denoiser's guess of it
@@ -233,11 +239,15 @@ class GuidedSampler:
                 g_norm = gd.flatten(1).norm(dim=1)
                 factor = (g.guidance_clip * s_norm / g_norm.clamp_min(1e-12)).clamp(max=1.0)
                 gd = gd * factor[:, None, None]
+            if g.step_limit == "noise":  # the mean moves by beta / sqrt(alpha) * gd: held to the step's noise std
+                gd = _clip_rms(gd * (beta / sqrt_a), var_g ** 0.5, free) * (sqrt_a / beta)
             score = score + gd
         x = (x + beta * score) / sqrt_a
         if guide and g.form == "mean":
             d = g.guidance_scale * var_g * h_mean
             clip = None if g.guidance_clip is None else g.guidance_clip * var_g ** 0.5
+            if g.step_limit == "noise":  # the tighter of the clip and the noise std, with no tensor comparison
+                clip = var_g ** 0.5 * (1.0 if g.guidance_clip is None else min(g.guidance_clip, 1.0))
             x = x + _clip_rms(d, clip, free)
         if noise is not None:
             x = x + noise_std * noise

@@ -19,6 +19,7 @@ from cedge_agent.config import CEDGEConfig
 from cedge_agent.diagnostics.prior_quality import PriorProbe, source_task
 from cedge_agent.models.data import SegmentDataset
 from cedge_agent.models.diffusion import TrajectoryPrior, ema_update, lr_factor, normalize_ident, prior_loss
+from cedge_agent.runtime.devices import canonical_device, restore_generator
 from cedge_agent.runtime.precision import warn_if_emulated
 
 
@@ -48,7 +49,7 @@ def train_prior(
     """
     torch.set_flush_denormal(True)  # weight decay leaves many weights denormal; on CPU they cost ~10x per matmul
     pc = config.prior
-    device = torch.device(device)
+    device = canonical_device(device)
     if not isinstance(source, SegmentDataset):
         source = SegmentDataset(source, pc.horizon, device=device, name="source dataset")
     if source.horizon != pc.horizon:
@@ -81,7 +82,7 @@ def train_prior(
         ema.load_state_dict(st["ema"])
         opt.load_state_dict(st["opt"])
         sched.load_state_dict(st["sched"])
-        gen.set_state(st["gen"].cpu())
+        restore_generator(gen, st["gen"], config.seed + int(st["step"]), ckpt_path)
         start = int(st["step"])
     log = CsvLog(os.path.join(run_dir, "prior_train.csv"), ["step", "loss", "lr", "model_error", "a0_error_k1"],
                  resume_step=start, tag="prior")

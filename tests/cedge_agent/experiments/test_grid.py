@@ -200,7 +200,8 @@ def test_grid_on_local_ray_survives_a_killed_run_and_reports_it(tmp_path):
                          env=env, capture_output=True, text=True)
     assert rep.returncode == 0, rep.stderr
     md = (runs_root / "report.md").read_text()
-    rows = [line for line in md.split("### Gravity and friction shifts")[1].splitlines() if line.startswith("| HalfCheetah")]
+    block = md.split("### Gravity and friction shifts")[1].split("\n## ")[0]  # up to the paper's own table
+    rows = [line for line in block.splitlines() if line.startswith("| HalfCheetah")]
     assert len(rows) == 8 and sum(1 for r in rows if "±" in r) == 2
     assert "| **total** |" in md and (runs_root / "aggregates.png").exists()
     # a rerun skips what is complete: every task finds its stages done

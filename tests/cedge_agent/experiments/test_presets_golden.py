@@ -12,12 +12,11 @@ import os
 import sys
 
 import pytest
-from helpers import TEST_DATA
 
 from cedge_agent.experiments.configs import METHODS
 from cedge_agent.experiments.presets import PRESETS, RunSpec, resolve_config, run_label
 
-GOLDEN = os.path.join(TEST_DATA, "golden_configs.json")
+GOLDEN = os.path.join(os.path.dirname(os.path.abspath(__file__)), os.pardir, os.pardir, "data", "golden_configs.json")
 TASKS = {"HalfCheetah": "HalfCheetah-gravity-0.5", "Hopper": "Hopper-gravity-0.5",
          "Walker2d": "Walker2d-friction-0.5", "Ant": "Ant-gravity-0.5"}
 

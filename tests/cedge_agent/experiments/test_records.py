@@ -63,3 +63,46 @@ def test_an_unevaluated_run_names_the_command_that_evaluates_it(tmp_path):
     os.remove(os.path.join(run, "eval", "results.json"))
     with pytest.raises(FileNotFoundError, match="evaluate.py --run"):
         make_record(run)
+
+
+def test_the_report_carries_the_papers_table_1_beside_the_runs(tmp_path):
+    from cedge_agent.experiments.report import paper_reference_table
+
+    table = paper_reference_table()
+    rows = [line for line in table.splitlines() if line.startswith("| ") and "---" not in line][1:]
+    assert len(rows) == 32  # 4 robots x gravity and friction x 4 levels
+    assert rows[0].startswith("| HalfCheetah-gravity-0.1 | 9.3 ± 1.9 |") and rows[0].endswith("| 20.0 ± 3.5 |")
+    results = str(tmp_path / "results")
+    write_record(results, make_record(_evaluated_run(str(tmp_path))))
+    md, _ = build_report(results, str(tmp_path / "docs"), name="results.md")
+    assert "## The paper's Table 1, for reference" in open(md).read()
+
+
+def test_a_grid_skips_the_runs_whose_record_is_in_the_results_folder(tmp_path, capsys):
+    import sys
+
+    from helpers import REPO
+
+    sys.path.insert(0, REPO)
+    import train
+    from cedge_agent.experiments.presets import RunSpec, resolve_config, run_label
+    from cedge_agent.experiments.records import RECORD_KIND, has_record
+    from cedge_agent.experiments.runs import sha256_json
+
+    results = str(tmp_path / "results")
+    for seed in (0, 1):
+        spec = RunSpec(task="HalfCheetah-gravity-0.5", method="iql", data="target", preset="smoke", seed=seed)
+        config = resolve_config(spec)
+        rec = {"kind": RECORD_KIND, "task": spec.task, "label": run_label(spec, config), "preset": "smoke",
+               "seed": seed, "config_sha256": sha256_json(config.to_dict())}
+        os.makedirs(os.path.dirname(record_path(results, rec)), exist_ok=True)
+        with open(record_path(results, rec), "w") as f:
+            json.dump(rec, f)
+        assert has_record(results, spec, config)
+        other = resolve_config(spec, ["iql.max_steps=61"])
+        assert not has_record(results, spec, other)  # another config: not this run's record
+    argv = ["--tasks", "HalfCheetah-gravity-0.5", "--methods", "iql", "--data", "target", "--seeds", "0", "1",
+            "--preset", "smoke", "--results-dir", results, "--runs-root", str(tmp_path / "runs")]
+    assert train.main(argv) == 0
+    assert "2 runs already have a record" in capsys.readouterr().out
+    assert not (tmp_path / "runs").exists()
