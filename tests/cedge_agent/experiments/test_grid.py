@@ -165,6 +165,7 @@ def _read_json(path):
         return None
 
 
+@pytest.mark.slow  # about 80 s of a local Ray cluster: outside the default suite's budget
 def test_grid_on_local_ray_survives_a_killed_run_and_reports_it(tmp_path):
     pytest.importorskip("ray")
     runs_root = tmp_path / "runs"
