@@ -503,3 +503,18 @@ def test_every_artifact_gets_the_mode_the_umask_gives(tmp_path, umask):
     assert {"prior.safetensors", "energies.safetensors", "prior_ckpt.pt", "target.hdf5", "results.csv",
             "run/run.json", "run/config.json", "run/.lock"} <= set(modes)
     assert oct((tmp_path / "run").stat().st_mode & 0o777) == oct(0o777 & ~umask)
+
+
+def test_a_cached_artifact_outside_the_prior_cache_and_the_run_is_refused(tmp_path):
+    from cedge_agent.experiments.pipeline import Pipeline
+    from cedge_agent.experiments.presets import RunSpec, resolve_config
+
+    spec = RunSpec(task="HalfCheetah-gravity-0.5", method="cedge-planner", preset="smoke")
+    pipe = Pipeline(spec, resolve_config(spec), str(tmp_path / "run"), str(tmp_path / "cache"), progress=False)
+    outside = tmp_path / "elsewhere"
+    outside.mkdir()
+    (outside / "prior.json").write_text("{}")
+    pipe.run.record["stages"]["prior"] = {"status": "done", "outputs": {"dir": str(outside),
+                                                                        "cache_path": "../elsewhere"}}
+    with pytest.raises(ValueError, match="outside the prior cache"):
+        pipe.cached_artifact("prior")
