@@ -20,7 +20,7 @@ import time
 from cedge_agent.experiments.configs import DATA_CHOICES, GUIDANCE_CHOICES, METHODS
 from cedge_agent.experiments.grid import DIE_WITH_PARENT, GridRun, expand_tasks, run_grid
 from cedge_agent.experiments.pipeline import UNTIL_CHOICES, Pipeline, check_device
-from cedge_agent.experiments.presets import PRESETS, RunSpec, resolve_config, run_label
+from cedge_agent.experiments.presets import PRESETS, RunSpec, preset_description, resolve_config, run_label
 from cedge_agent.experiments.records import has_record, make_record, write_record
 from cedge_agent.experiments.runs import absolute_outputs, read_record
 from cedge_agent.runtime.memory import keep_freed_memory
@@ -36,7 +36,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", default=None, choices=METHODS)
     p.add_argument("--data", default="source+target", choices=DATA_CHOICES, help="datasets for --method iql / td3bc")
     p.add_argument("--guidance", default="all", choices=GUIDANCE_CHOICES, help="energy terms (the paper's ablations)")
-    p.add_argument("--preset", default="cpu", choices=PRESETS)
+    p.add_argument("--preset", default="cpu", choices=PRESETS,
+                   help="; ".join(f"{name}: {preset_description(name)}" for name in PRESETS))
     p.add_argument("--seed", type=cli_int(0, 2**31 - 1), default=0)
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
     p.add_argument("--run-dir", default=None, help="default runs/TASK/METHOD-PRESET-seedN")
