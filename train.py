@@ -37,7 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", default="source+target", choices=DATA_CHOICES, help="datasets for --method iql / td3bc")
     p.add_argument("--guidance", default="all", choices=GUIDANCE_CHOICES, help="energy terms (the paper's ablations)")
     p.add_argument("--preset", default="cpu", choices=PRESETS,
-                   help="; ".join(f"{name}: {preset_description(name)}" for name in PRESETS))
+                   help="; ".join(f"{name}: {preset_description(name).rstrip('.')}" for name in PRESETS))
     p.add_argument("--seed", type=cli_int(0, 2**31 - 1), default=0)
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
     p.add_argument("--run-dir", default=None, help="default runs/TASK/METHOD-PRESET-seedN")
